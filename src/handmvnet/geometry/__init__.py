@@ -1,0 +1,1 @@
+"""Cameras, rigs, projection, triangulation and crop/heatmap coordinate maps."""
