@@ -25,8 +25,8 @@ def load_npz(path: str | Path, required: Sequence[str] = (), optional: Sequence[
             keys = set(f.files)
             missing = [k for k in required if k not in keys]
             if missing:
-                raise InputError(f"missing key(s) {', '.join(missing)} (has: {', '.join(sorted(keys)) or 'none'})",
-                                 path)
+                have = ", ".join(sorted(keys)) or "none"
+                raise InputError(f"missing key(s) {', '.join(missing)} (has: {have})", path)
             out = {k: f[k] for k in [*required, *optional] if k in keys}
     except InputError:
         raise
