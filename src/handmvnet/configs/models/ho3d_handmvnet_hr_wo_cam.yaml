@@ -1,0 +1,32 @@
+# HandMvNet-HR w/o cam. (HRNet-W40), ho3d (5 views)
+name: ho3d_handmvnet_hr_wo_cam
+num_views: 5
+input_size: 256
+use_camera: false
+reference_view: 0
+backbone:
+  name: hrnet_w40
+  kind: hrnet          # all four branches: 40@64, 80@32, 160@16, 320@8 at 256 input
+  pretrained: false
+head:
+  kind: conv3x3_s2     # 3x3 conv stride 2 from the 40-channel branch -> 21 x 32 x 32
+  level: 0
+  softargmax_beta: 1.0
+  learnable_beta: false
+sampler:
+  levels: [0, 1, 2, 3]
+  channels: [20, 40, 80, 160]   # c -> c/2 per branch, sampled at per-branch rescaled cells
+fusion:
+  layers: 5
+  heads: 8
+  head_dim: 128
+  ff_dim: 128
+  dropout: 0.1
+  sin_pe: true
+  joint_pe: true
+decoder:
+  hidden: [256, 64]
+  negative_slope: 0.01
+root:
+  branch: false
+  triangulate: true

@@ -1,0 +1,119 @@
+"""handmvnet checkpoints (docs/DEVELOPING.md "Checkpoints").
+
+A handmvnet checkpoint is a ``torch.save``d dict readable with ``torch.load(weights_only=True)``:
+``{"format": "handmvnet", "version": 1, "model_config": <plain dict>, "state_dict": {...}, **extra}``.
+A Lightning checkpoint written by ``handmvnet train`` holds ``model_config`` in ``hyper_parameters``
+and the network under the ``model.`` prefix; :func:`load_model` reads both.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..config import to_dict
+from ..errors import InputError
+
+FORMAT = "handmvnet"
+VERSION = 1
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, **extra: Any) -> Path:
+    """Write ``model`` (a HandMvNet) with its config to ``path`` atomically (temp file + os.replace).
+
+    ``extra`` entries (plain types / tensors only) are stored beside the standard keys.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    data = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model_config": to_dict(model.config),
+        "state_dict": state,
+        **extra,
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(data, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
+    """The raw checkpoint dict, loaded with ``weights_only=True`` (no arbitrary objects unpickled)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path)
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure means an unusable file for the user
+        msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+        raise InputError(f"cannot read checkpoint with weights_only=True ({msg})", path) from None
+    if not isinstance(data, dict):
+        raise InputError("checkpoint is not a dict", path)
+    return data
+
+
+def split_checkpoint(data: dict[str, Any], path: str | Path | None = None) -> tuple[dict, dict]:
+    """(model_config dict, network state dict) of a handmvnet or Lightning checkpoint dict."""
+    if data.get("format") == FORMAT:
+        if data.get("version") != VERSION:
+            raise InputError(f"unsupported handmvnet checkpoint version {data.get('version')!r}", path)
+        return data["model_config"], data["state_dict"]
+    hp = data.get("hyper_parameters")
+    if (
+        isinstance(hp, dict)
+        and isinstance(hp.get("model_config"), dict)
+        and isinstance(data.get("state_dict"), dict)
+    ):
+        sd = {k[len("model.") :]: v for k, v in data["state_dict"].items() if k.startswith("model.")}
+        if not sd:
+            raise InputError("Lightning checkpoint has no 'model.' tensors in its state_dict", path)
+        return hp["model_config"], sd
+    if isinstance(hp, dict) and "model_params" in hp:
+        raise InputError(
+            "this is a reference-code checkpoint; convert it with 'handmvnet convert-reference'", path
+        )
+    raise InputError(
+        "not a handmvnet checkpoint (no 'format': 'handmvnet' and no hyper_parameters.model_config)", path
+    )
+
+
+def load_model(path: str | Path, map_location: Any = "cpu") -> nn.Module:
+    """A HandMvNet rebuilt from the checkpoint's config, weights loaded (strict), in eval mode."""
+    from ..config import from_dict
+    from .config import ModelConfig
+    from .model import HandMvNet
+
+    data = read_checkpoint(path, map_location)
+    cfg_dict, sd = split_checkpoint(data, path)
+    cfg = from_dict(ModelConfig, cfg_dict, source=path)
+    model = HandMvNet(cfg)
+    own = model.state_dict()
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    if missing or unexpected:
+        what = f"missing '{missing[0]}'" if missing else f"unexpected '{unexpected[0]}'"
+        raise InputError(
+            f"checkpoint state dict does not fit its model config ({len(missing)} missing, "
+            f"{len(unexpected)} unexpected; {what})",
+            path,
+        )
+    bad = [k for k in own if tuple(own[k].shape) != tuple(sd[k].shape)]
+    if bad:
+        raise InputError(
+            f"tensor '{bad[0]}' has shape {tuple(sd[bad[0]].shape)}, expected {tuple(own[bad[0]].shape)}",
+            path,
+        )
+    model.load_state_dict(sd, strict=True)
+    return model.to(map_location if isinstance(map_location, (str, torch.device)) else "cpu").eval()

@@ -1,0 +1,152 @@
+"""Typed configuration of the HandMvNet network (one :class:`ModelConfig` per preset YAML).
+
+Only :func:`model_config_from` turns raw data (a preset name, a YAML path, a dict) into a
+:class:`ModelConfig`; the modules take explicit arguments built from it in :mod:`.model`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from ..config import from_dict, load_yaml
+from ..errors import ConfigError
+
+
+@dataclass
+class BackboneConfig:
+    """Image encoder.
+
+    ``kind``: ``resnet`` (a timm ResNet truncated after ``last_layer``; with ``stride1_last`` the last
+    kept layer runs at stride 1 without dilation, as in the paper), ``hrnet`` (a timm HRNet, all four
+    branches) or ``timm`` (any timm ``features_only`` model, levels ``out_indices``).
+    ``pretrained``: false, true (timm's own weights; needs the network) or a local weights file
+    (``.pth`` / ``.pt`` / ``.safetensors``) holding the full timm model's state dict.
+    """
+
+    name: str = "resnet50"
+    kind: Literal["resnet", "hrnet", "timm"] = "resnet"
+    pretrained: bool | str = False
+    last_layer: int = 3
+    stride1_last: bool = True
+    out_indices: list[int] | None = None
+
+
+@dataclass
+class HeadConfig:
+    """2D joint head and soft-argmax.
+
+    ``kind``: ``conv1x1`` (1×1 conv C→``hidden``, BN, ReLU, 1×1 conv →21; the paper's ResNet head) or
+    ``conv3x3_s2`` (one 3×3 conv of stride 2; the HRNet head). ``level``: the backbone level it reads.
+    ``softargmax_beta``: softmax temperature factor (logits × beta), optionally ``learnable_beta``.
+    ``reference_x1000``: the reference code's ×1000 logits (a hard argmax; its defect 1) — only for
+    reproducing the reference forward pass.
+    """
+
+    kind: Literal["conv1x1", "conv3x3_s2"] = "conv1x1"
+    level: int = -1
+    hidden: int = 512
+    softargmax_beta: float = 1.0
+    learnable_beta: bool = False
+    reference_x1000: bool = False
+
+
+@dataclass
+class SamplerConfig:
+    """Point feature sampler: per backbone level, 1×1 conv C→c, BN, ReLU, then bilinear sampling.
+
+    ``levels``: the backbone levels sampled (null: all). ``channels``: output channels per level
+    (null: ``ratio`` × the level's channels).
+    """
+
+    levels: list[int] | None = None
+    channels: list[int] | None = None
+    ratio: float = 0.5
+
+
+@dataclass
+class FusionConfig:
+    """Multi-view attention fusion: ``layers`` (odd) = (L−1)/2 self, 1 cross, (L−1)/2 self."""
+
+    layers: int = 5
+    heads: int = 8
+    head_dim: int = 128
+    ff_dim: int = 128
+    dropout: float = 0.1
+    sin_pe: bool = True
+    joint_pe: bool = True
+
+
+@dataclass
+class DecoderConfig:
+    """Chebyshev graph-convolution joint decoder (order K = 2), widths ``hidden`` then 3."""
+
+    hidden: list[int] = field(default_factory=lambda: [256, 64])
+    negative_slope: float = 0.01
+
+
+@dataclass
+class RootConfig:
+    """Absolute root. ``branch``: the learned root branch (attention over the V wrist tokens).
+    ``triangulate``: with cameras, triangulate the predicted 2D wrist across views."""
+
+    branch: bool = False
+    layers: int = 3
+    hidden: int = 64
+    triangulate: bool = True
+
+
+@dataclass
+class ModelConfig:
+    """The whole network. ``use_camera``: the with-camera mode (crop PE from boxes + intrinsics).
+    ``num_views``: the trained view count (any V ≤ it at inference). ``input_size``: crop side S."""
+
+    name: str = "handmvnet"
+    num_views: int = 8
+    input_size: int = 256
+    use_camera: bool = True
+    reference_view: int = 0
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    root: RootConfig = field(default_factory=RootConfig)
+
+    def __post_init__(self) -> None:
+        if self.fusion.layers < 1 or self.fusion.layers % 2 != 1:
+            raise ConfigError(f"fusion.layers must be odd and positive, got {self.fusion.layers}")
+        if self.num_views < 2:
+            raise ConfigError(f"num_views must be at least 2, got {self.num_views}")
+        if not 0 <= self.reference_view < self.num_views:
+            raise ConfigError(f"reference_view must be in 0..{self.num_views - 1}, got {self.reference_view}")
+        if self.head.softargmax_beta <= 0:
+            raise ConfigError(f"head.softargmax_beta must be positive, got {self.head.softargmax_beta}")
+
+
+def preset_dir() -> Path:
+    """The folder of the shipped model presets (``configs/models``)."""
+    return Path(str(resources.files("handmvnet") / "configs" / "models"))
+
+
+def list_presets() -> list[str]:
+    """Names of the shipped model presets."""
+    return sorted(p.stem for p in preset_dir().glob("*.yaml"))
+
+
+def model_config_from(spec: str | Path | ModelConfig | dict[str, Any]) -> ModelConfig:
+    """A :class:`ModelConfig` from a preset name, a YAML path, a plain dict or a ModelConfig."""
+    if isinstance(spec, ModelConfig):
+        return spec
+    if isinstance(spec, dict):
+        return from_dict(ModelConfig, spec)
+    path = Path(spec)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        data = load_yaml(path)
+        return from_dict(ModelConfig, data.get("model", data), source=path)
+    preset = preset_dir() / f"{spec}.yaml"
+    if not preset.exists():
+        raise ConfigError(f"unknown model preset '{spec}' (known: {', '.join(list_presets())})")
+    return from_dict(ModelConfig, load_yaml(preset), source=preset)
