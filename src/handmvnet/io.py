@@ -20,6 +20,10 @@ def load_npz(path: str | Path, required: Sequence[str] = (), optional: Sequence[
     path = Path(path)
     if not path.is_file():
         raise InputError("file not found", path)
+    # np.load would treat a non-zip file as .npy or as a pickle; an .npz is always a zip archive
+    if not zipfile.is_zipfile(path):
+        raise InputError("not a readable .npz file (not a zip archive)", path)
+    out = {}
     try:
         with np.load(path, allow_pickle=False) as f:
             keys = set(f.files)
@@ -27,13 +31,17 @@ def load_npz(path: str | Path, required: Sequence[str] = (), optional: Sequence[
             if missing:
                 have = ", ".join(sorted(keys)) or "none"
                 raise InputError(f"missing key(s) {', '.join(missing)} (has: {have})", path)
-            out = {k: f[k] for k in [*required, *optional] if k in keys}
+            for k in [*required, *optional]:
+                if k in keys:
+                    try:
+                        out[k] = f[k]
+                    except ValueError:  # object arrays need pickle
+                        raise InputError(f"'{k}' is an object array, which needs pickle; refused", path
+                                         ) from None
     except InputError:
         raise
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
         raise InputError(f"not a readable .npz file ({e})", path) from None
-    except ValueError as e:  # object arrays need pickle
-        raise InputError(f"cannot read arrays without pickle ({e})", path) from None
     return out
 
 
