@@ -1,0 +1,249 @@
+r"""Multi-view triangulation: weighted linear DLT, RANSAC over view pairs, Levenberg–Marquardt refinement.
+
+Symbols: V views, N points (e.g. 21 joints), ``...`` any batch shape (hands, frames), broadcast between
+arguments. 2D points are (x, y) pixels; 3D points metres in the frame that ``proj`` / ``cam_from_world``
+map from (the world).
+
+Missing views: a view counts for a point when its 2D point is finite and its weight is > 0. A NaN point
+or a weight of 0 (or below) is a missing view. **A point seen in fewer than two views triangulates to NaN**
+(all three coordinates), never to an arbitrary value; :func:`valid_view_count` tells how many views each
+point had. Gradients of NaN outputs are zero, so a masked loss stays finite.
+
+Linear DLT (:func:`triangulate`): for each valid view the rows ``w (x P₃ − P₁)`` and ``w (y P₃ − P₂)``
+(P = the 3×4 projection matrix, P_k its rows, w the weight) are stacked into A and the homogeneous point
+is the unit vector minimising ‖A X‖, i.e. the eigenvector of the smallest eigenvalue of the 4×4 normal
+matrix AᵀA (one batched ``torch.linalg.eigh``; float64 inside, whatever the input dtype). With unit
+weights this is exactly ``cv2.triangulatePoints``' solution. It works on *undistorted* pixels;
+:func:`triangulate_cameras` undistorts first.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+from torch import Tensor
+
+from .projection import project_jacobian, project_world, projection_matrices, undistort_points
+
+#: Methods accepted by :func:`triangulate_cameras` / ``CameraRig.triangulate``.
+METHODS = ("dlt", "ransac")
+
+
+def _weights(points_2d: Tensor, weights: Tensor | None) -> Tensor:
+    """Effective weights (..., V, N): 0 where the point is missing (NaN) or the weight is ≤ 0 / NaN."""
+    finite = torch.isfinite(points_2d).all(-1)
+    if weights is None:
+        w = finite.to(points_2d.dtype)
+    else:
+        w = weights.to(points_2d.dtype)
+        w = torch.where(finite & torch.isfinite(w) & (w > 0), w, torch.zeros_like(w))
+    return w
+
+
+def valid_view_count(points_2d: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Number of views (..., N) long in which each point is present (finite, weight > 0)."""
+    return (_weights(points_2d, weights) > 0).sum(-2)
+
+
+def triangulate(points_2d: Tensor, proj: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Linear (DLT) triangulation of undistorted pixel points, optionally confidence-weighted.
+
+    Args:
+        points_2d: (..., V, N, 2) undistorted pixels (x, y); NaN = missing.
+        proj: (..., V, 3, 4) projection matrices ``K [R | t]`` mapping world points to those pixels.
+        weights: (..., V, N) confidences ≥ 0 or None (all 1); 0 = missing. Each view's two DLT rows are
+            multiplied by its weight (so its squared algebraic error counts ``w²``).
+
+    Returns:
+        (..., N, 3) world points; NaN for points seen in fewer than two views. Same dtype as
+        ``points_2d``; differentiable w.r.t. points, weights and projection matrices.
+    """
+    out_dtype = points_2d.dtype
+    pts = points_2d.double()
+    w = _weights(pts, None if weights is None else weights.double())
+    enough = (w > 0).sum(-2) >= 2  # (..., N)
+    pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
+    p = proj.double()[..., None, :, :]  # (..., V, 1, 3, 4)
+    rx = pts[..., 0:1] * p[..., 2, :] - p[..., 0, :]  # (..., V, N, 4)
+    ry = pts[..., 1:2] * p[..., 2, :] - p[..., 1, :]
+    rows = torch.stack([rx, ry], -2) * w[..., None, None]  # (..., V, N, 2, 4)
+    rows = rows.movedim(-4, -3)  # (..., N, V, 2, 4)
+    rows = rows.reshape(*rows.shape[:-3], -1, 4)  # (..., N, 2V, 4)
+    normal = rows.transpose(-1, -2) @ rows  # (..., N, 4, 4)
+    # Scaling by the trace changes no eigenvector but keeps the eigen solver well conditioned.
+    trace = normal.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
+    normal = normal / trace.clamp_min(torch.finfo(normal.dtype).tiny)
+    # Points without two views get a harmless matrix with distinct eigenvalues: eigh's backward
+    # divides by eigenvalue gaps, and a degenerate matrix would turn masked gradients into NaN.
+    spare = torch.diag(normal.new_tensor([1.0, 2.0, 3.0, 4.0]))
+    normal = torch.where(enough[..., None, None], normal, spare)
+    _, vecs = torch.linalg.eigh(normal)
+    x_h = vecs[..., 0]  # (..., N, 4) eigenvector of the smallest eigenvalue
+    x = x_h[..., :3] / x_h[..., 3:]
+    x = torch.where(enough[..., None], x, torch.full_like(x, float("nan")))
+    return x.to(out_dtype)
+
+
+def _project_homogeneous(proj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Pixels (..., N, 2) and depths (..., N) of points (..., N, 3) under proj (..., 3, 4)."""
+    h = points @ proj[..., :3].transpose(-1, -2) + proj[..., None, :, 3]  # (..., N, 3)
+    return h[..., :2] / h[..., 2:], h[..., 2]
+
+
+def triangulate_ransac(points_2d: Tensor, proj: Tensor, weights: Tensor | None = None,
+                       threshold: float = 10.0) -> tuple[Tensor, Tensor]:
+    """Robust triangulation: best view pair by reprojection inliers, then a weighted DLT on its inliers.
+
+    Every pair of views is tried (V(V−1)/2 hypotheses, all points at once; deterministic). A hypothesis'
+    inliers are the valid views whose reprojection error is below ``threshold`` pixels with the point in
+    front of the camera; the best hypothesis has the lowest truncated squared error (MSAC score:
+    Σ_valid views min(err², threshold²)), which favours more inliers and then smaller errors. The
+    result is :func:`triangulate` over the inlier views with the given weights.
+
+    Args:
+        points_2d: (..., V, N, 2) undistorted pixels, NaN = missing.
+        proj: (..., V, 3, 4) projection matrices.
+        weights: (..., V, N) or None, as in :func:`triangulate`.
+        threshold: inlier reprojection threshold in pixels.
+
+    Returns:
+        points (..., N, 3) (NaN where fewer than two valid views) and inliers (..., V, N) bool.
+    """
+    out_dtype = points_2d.dtype
+    pts = points_2d.double()
+    proj = proj.double()
+    w = _weights(pts, None if weights is None else weights.double())
+    num_views = pts.shape[-3]
+    batch = torch.broadcast_shapes(pts.shape[:-3], proj.shape[:-3])
+    pts = pts.expand(*batch, *pts.shape[-3:])
+    proj = proj.expand(*batch, *proj.shape[-3:])
+    w = w.expand(*batch, *w.shape[-2:])
+    if num_views < 2:
+        return triangulate(points_2d, proj, weights), w > 0
+    pairs = torch.tensor(list(itertools.combinations(range(num_views), 2)), device=pts.device)  # (P, 2)
+    nd = len(batch)
+    pair_pts = pts[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N, 2)
+    pair_proj = proj[(slice(None),) * nd + (pairs,)]  # (..., P, 2, 3, 4)
+    pair_w = w[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N)
+    hyp = triangulate(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
+    pix, depth = _project_homogeneous(proj[..., None, :, :, :], hyp[..., :, None, :, :])  # (..., P, V, N, ·)
+    err = (pix - pts[..., None, :, :, :]).norm(dim=-1)  # (..., P, V, N)
+    valid = w[..., None, :, :] > 0
+    ok = valid & (depth > 0) & torch.isfinite(err)
+    inlier = ok & (err < threshold)
+    cost = torch.where(ok, err.square().clamp_max(threshold**2), torch.full_like(err, threshold**2))
+    score = cost.sum(-2)  # (..., P, N)
+    score = torch.where(torch.isfinite(hyp).all(-1), score, torch.full_like(score, float("inf")))
+    best = score.argmin(-2)  # (..., N)
+    idx = best[..., None, None, :].expand(*best.shape[:-1], 1, num_views, best.shape[-1])
+    best_inliers = inlier.gather(-3, idx).squeeze(-3)  # (..., V, N)
+    final = triangulate(pts, proj, w * best_inliers)
+    return final.to(out_dtype), best_inliers
+
+
+def reprojection_error(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tensor | None,
+                       cam_from_world: Tensor) -> Tensor:
+    """Pixel distance (..., V, N) between observed points_2d (..., V, N, 2) and projected world points.
+
+    ``points_world`` (..., N, 3) metres; K (..., V, 3, 3), dist (..., V, 5) or None, cam_from_world
+    (..., V, 4, 4). NaN where the observation or the 3D point is missing.
+    """
+    proj = project_world(points_world[..., None, :, :], K, dist, cam_from_world)  # (..., V, N, 2)
+    return (proj - points_2d).norm(dim=-1)
+
+
+def refine_points(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tensor | None,
+                  cam_from_world: Tensor, weights: Tensor | None = None, iterations: int = 10) -> Tensor:
+    """Levenberg–Marquardt refinement of 3D points on the (distorted) reprojection error.
+
+    Minimises Σ_views w² ‖project(X) − x‖² per point, with the full distortion model and an analytic
+    Jacobian; all points in one batch, ``iterations`` damped Gauss–Newton steps, each accepted per point
+    only if it lowers the cost (the damping then shrinks, otherwise it grows).
+
+    Args:
+        points_world: (..., N, 3) initial points (e.g. from :func:`triangulate`); NaN rows stay NaN.
+        points_2d: (..., V, N, 2) observed (distorted) pixels, NaN = missing.
+        K, dist, cam_from_world: (..., V, 3, 3), (..., V, 5) or None, (..., V, 4, 4).
+        weights: (..., V, N) or None, as in :func:`triangulate`.
+
+    Returns:
+        (..., N, 3) refined points, dtype of ``points_world``.
+    """
+    out_dtype = points_world.dtype
+    pts = points_2d.double()
+    K, cam_from_world = K.double(), cam_from_world.double()
+    dist = None if dist is None else dist.double()
+    w = _weights(pts, None if weights is None else weights.double())
+    obs = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
+    start = points_world.double()
+    usable = torch.isfinite(start).all(-1) & ((w > 0).sum(-2) >= 2)  # (..., N)
+    x = torch.where(usable[..., None], start, torch.zeros_like(start))
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+
+    def residual_cost(x: Tensor) -> Tensor:
+        pix = project_world(x[..., None, :, :], K, dist, cam_from_world)  # (..., V, N, 2)
+        r = (pix - obs) * w[..., None]
+        r = torch.where(w[..., None] > 0, r, torch.zeros_like(r))
+        return r.square().sum((-1, -3))  # (..., N)
+
+    lam = torch.full(x.shape[:-1], 1e-3, dtype=x.dtype, device=x.device)
+    cost = residual_cost(x)
+    for _ in range(iterations):
+        pix, jac = project_jacobian(x[..., None, :, :], K, dist, cam_from_world)  # (..., V, N, 2[, 3])
+        r = (pix - obs) * w[..., None]
+        jw = jac * w[..., None, None]
+        live = (w[..., None] > 0) & torch.isfinite(r)
+        r = torch.where(live, r, torch.zeros_like(r))
+        jw = torch.where(live[..., None], jw, torch.zeros_like(jw))
+        hess = (jw.transpose(-1, -2) @ jw).sum(-4)  # (..., N, 3, 3)
+        grad = (jw.transpose(-1, -2) @ r[..., None]).sum(-4)  # (..., N, 3, 1)
+        damped = hess + lam[..., None, None] * (hess * eye + 1e-12 * eye)
+        step = torch.linalg.solve(damped, -grad)[..., 0]  # (..., N, 3)
+        step = torch.where(usable[..., None] & torch.isfinite(step), step, torch.zeros_like(step))
+        cand = x + step
+        new_cost = residual_cost(cand)
+        better = torch.isfinite(new_cost) & (new_cost < cost)
+        x = torch.where(better[..., None], cand, x)
+        cost = torch.where(better, new_cost, cost)
+        lam = torch.where(better, lam * 0.1, lam * 10).clamp(1e-9, 1e9)
+    x = torch.where(usable[..., None], x, torch.full_like(x, float("nan")))
+    return x.to(out_dtype)
+
+
+def triangulate_cameras(points_2d: Tensor, K: Tensor, dist: Tensor | None, cam_from_world: Tensor,
+                        weights: Tensor | None = None, method: str = "dlt", refine: bool = False,
+                        threshold: float = 10.0, refine_iterations: int = 10) -> Tensor:
+    """Triangulate distorted pixel points seen by calibrated cameras (what ``CameraRig.triangulate`` does).
+
+    The points are undistorted (:func:`~handmvnet.geometry.projection.undistort_points`, pixels), then
+    triangulated by ``method`` — ``"dlt"`` (:func:`triangulate`) or ``"ransac"``
+    (:func:`triangulate_ransac`; outlier views get weight 0 afterwards) — and optionally refined on the
+    distorted reprojection error (:func:`refine_points`).
+
+    Args:
+        points_2d: (..., V, N, 2) image pixels, NaN = missing.
+        K: (..., V, 3, 3); dist: (..., V, 5) OpenCV coefficients or None; cam_from_world (..., V, 4, 4).
+        weights: (..., V, N) confidences or None; 0 = missing.
+        threshold: RANSAC inlier threshold in pixels.
+
+    Returns:
+        (..., N, 3) world points (metres), NaN where fewer than two (inlier) views; dtype of points_2d.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    out_dtype = points_2d.dtype
+    pts = points_2d.double()
+    K64, c64 = K.double(), cam_from_world.double()
+    d64 = None if dist is None else dist.double()
+    und = undistort_points(pts, K64, d64)
+    proj = projection_matrices(K64, c64)
+    w = None if weights is None else weights.double()
+    if method == "dlt":
+        x = triangulate(und, proj, w)
+    else:
+        x, inliers = triangulate_ransac(und, proj, w, threshold)
+        w = _weights(pts, w) * inliers
+    if refine:
+        x = refine_points(x, pts, K64, d64, c64, w, refine_iterations)
+    return x.to(out_dtype)
