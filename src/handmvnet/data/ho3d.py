@@ -1,0 +1,216 @@
+r"""HO3D-MV from the original HO3D v3 release tree (``--format ho3d``).
+
+Layout (see docs/datasets.md)::
+
+    <root>/{train,evaluation}/<SEQ><d>/rgb/<FFFF>.jpg        640×480, d = camera digit 0..4
+    <root>/{train,evaluation}/<SEQ><d>/meta/<FFFF>.pkl       pickle (latin1): handJoints3D (21, 3) m
+                                                              (evaluation: (3,) root only), handPose (48),
+                                                              handBeta (10), camMat (3, 3), …
+    <root>/calibration/<SEQ>/calibration/cam_orders.txt      5 ints
+    <root>/calibration/<SEQ>/calibration/trans_<i>.txt       4×4, camera → world
+
+The 7 sequences recorded by all 5 cameras: train ABF1, BB1, GSF1, MDF1, SiBF1; test GPMF1, SB1 (no
+validation split; expected 9,087 / 2,706 samples on the full release). A camera folder is looked up
+under ``train/`` and then ``evaluation/``; a sample is a frame whose rgb and meta files exist for all 5
+cameras. View order (POEM): camera 2 first, then 0, 1, 3, 4.
+
+Conversions: annotations are in OpenGL camera axes, multiplied by diag(1, −1, −1) (3D points and the
+MANO root rotation) into OpenCV axes; joints reordered HO3D → MANO21. The calibration is taken as
+camera → world in OpenCV axes. ``cam_orders`` maps a camera digit d to a ``trans_<i>.txt`` file, and
+two toolkits disagree on how: ``cam_order_convention="toolkit"`` (the dataset's own toolkit, default)
+uses ``i = cam_orders.index(d)``, ``"poem"`` uses ``i = cam_orders[d]``. ``datasets check`` reports the
+reprojection error of the per-camera annotations through the calibration, which is small only for the
+convention that matches the data.
+
+Labels: ``joints_ref`` is camera 2's own annotation (or, when that camera has only the root, another
+camera's annotation moved through the calibration); ``joints_2d[v]`` is camera v's own annotation
+projected with its ``camMat`` (or the reference joints projected when v has none).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .. import safe_pickle
+from ..errors import DatasetError
+from ..skeleton import HO3D_TO_MANO21
+from .base import MultiViewDataset, apply_rigid, invert_rigid, project, read_image
+
+TRAIN_SEQUENCES: tuple[str, ...] = ("ABF1", "BB1", "GSF1", "MDF1", "SiBF1")
+TEST_SEQUENCES: tuple[str, ...] = ("GPMF1", "SB1")
+SPLITS = ("train", "test")
+VIEW_ORDER: tuple[int, ...] = (2, 0, 1, 3, 4)
+EXPECTED_COUNTS = {"train": 9087, "test": 2706}
+CONVENTIONS = ("toolkit", "poem")
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
+IMAGE_SIZE = (640, 480)
+
+
+def trans_index(cam_orders: Sequence[int], digit: int, convention: str) -> int:
+    """Index i of the ``trans_<i>.txt`` file of camera ``digit`` under a ``cam_orders`` convention."""
+    if convention == "toolkit":
+        return list(cam_orders).index(digit)
+    if convention == "poem":
+        return int(cam_orders[digit])
+    raise DatasetError(f"cam_order_convention must be one of {', '.join(CONVENTIONS)}, got '{convention}'")
+
+
+def _read_matrix(path: Path, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.loadtxt(path, dtype=np.float64)
+    except FileNotFoundError:
+        raise DatasetError("file not found", path) from None
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"not a numeric text file ({e})", path) from None
+    if arr.size != int(np.prod(shape)) or not np.isfinite(arr).all():
+        raise DatasetError(f"expected {int(np.prod(shape))} finite numbers, got {arr.size}", path)
+    return arr.reshape(shape)
+
+
+def read_meta_pkl(path: Path) -> dict[str, Any]:
+    """A HO3D meta pickle through the restricted unpickler (NumPy arrays and builtins only)."""
+    meta = safe_pickle.load(path, encoding="latin1")
+    if not isinstance(meta, dict):
+        raise DatasetError("meta pickle is not a dict", path)
+    if meta.get("camMat") is None:
+        raise DatasetError("meta lacks 'camMat'", path)
+    k = np.asarray(meta["camMat"], np.float64)
+    if k.shape != (3, 3) or not np.isfinite(k).all():
+        raise DatasetError(f"'camMat' has shape {k.shape}, expected (3, 3)", path)
+    return meta
+
+
+def _full_joints(meta: dict[str, Any], path: Path) -> np.ndarray | None:
+    """(21, 3) MANO21 joints in OpenCV camera axes, metres; None when the meta has the root only."""
+    j = meta.get("handJoints3D")
+    if j is None:
+        return None
+    j = np.asarray(j, np.float64)
+    if j.shape == (3,):
+        return None
+    if j.shape != (21, 3) or not np.isfinite(j).all():
+        raise DatasetError(f"'handJoints3D' has shape {j.shape}, expected (21, 3)", path)
+    return (j @ OPENGL_TO_OPENCV.T)[list(HO3D_TO_MANO21)]
+
+
+class HO3DMultiView(MultiViewDataset):
+    """HO3D-MV samples from the original v3 tree (see the module docstring)."""
+
+    format_name = "ho3d"
+
+    def __init__(self, root: str | Path, split: str = "train", cam_order_convention: str = "toolkit",
+                 views: Sequence[int | str] | None = None, transform: Any = None):
+        super().__init__(views, transform)
+        if split not in SPLITS:
+            raise DatasetError(f"unknown split '{split}' (HO3D-MV has {', '.join(SPLITS)})")
+        if cam_order_convention not in CONVENTIONS:
+            raise DatasetError(f"cam_order_convention must be one of {', '.join(CONVENTIONS)}, "
+                               f"got '{cam_order_convention}'")
+        self.root, self.split, self.convention = Path(root), split, cam_order_convention
+        if not self.root.is_dir():
+            raise DatasetError("dataset folder not found", self.root)
+        self._calib: dict[str, np.ndarray] = {}
+        self.index: list[tuple[str, str, list[Path]]] = []  # (sequence, frame, camera folders in digit order)
+        for seq in TRAIN_SEQUENCES if split == "train" else TEST_SEQUENCES:
+            self._index_sequence(seq)
+
+    def _camera_folder(self, seq: str, digit: int) -> Path | None:
+        for sub in ("train", "evaluation"):
+            p = self.root / sub / f"{seq}{digit}"
+            if p.is_dir():
+                return p
+        return None
+
+    def _index_sequence(self, seq: str) -> None:
+        folders = [self._camera_folder(seq, d) for d in range(5)]
+        if all(f is None for f in folders):
+            return  # sequence not downloaded: counts show it
+        missing = [f"{seq}{d}" for d, f in enumerate(folders) if f is None]
+        if missing:
+            raise DatasetError(f"sequence {seq} lacks camera folder(s) {', '.join(missing)}",
+                               self.root / "train" / missing[0])
+        frames = None
+        for f in folders:
+            names = {p.stem for p in (f / "rgb").glob("*.jpg")} & {p.stem for p in (f / "meta").glob("*.pkl")}
+            frames = names if frames is None else frames & names
+        for frame in sorted(frames or ()):
+            self.index.append((seq, frame, folders))  # type: ignore[arg-type]
+
+    def world_from_cam(self, seq: str) -> np.ndarray:
+        """(5, 4, 4) camera → world of camera digits 0..4 under the chosen cam_orders convention."""
+        if seq not in self._calib:
+            d = self.root / "calibration" / seq / "calibration"
+            orders_path = d / "cam_orders.txt"
+            orders = _read_matrix(orders_path, (5,)).astype(int).tolist()
+            if sorted(orders) != list(range(5)):
+                raise DatasetError(f"cam_orders {orders} is not a permutation of 0..4", orders_path)
+            mats = [_read_matrix(d / f"trans_{trans_index(orders, digit, self.convention)}.txt", (4, 4))
+                    for digit in range(5)]
+            self._calib[seq] = np.stack(mats)
+        return self._calib[seq]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def sample_files(self, index: int) -> list[Path]:
+        _, frame, folders = self.index[index]
+        return [p for d in VIEW_ORDER for p in (folders[d] / "rgb" / f"{frame}.jpg",
+                                                 folders[d] / "meta" / f"{frame}.pkl")]
+
+    def load_raw(self, index: int, decode: bool = True) -> dict[str, Any]:
+        seq, frame, folders = self.index[index]
+        w_from_c = self.world_from_cam(seq)[list(VIEW_ORDER)]
+        cam_from_ref = invert_rigid(w_from_c) @ w_from_c[0]
+        cam_from_ref[0] = np.eye(4)
+        metas, own = [], []
+        for d in VIEW_ORDER:
+            path = folders[d] / "meta" / f"{frame}.pkl"
+            meta = read_meta_pkl(path)
+            metas.append(meta)
+            own.append(_full_joints(meta, path))
+        first = next((i for i, j in enumerate(own) if j is not None), None)
+        if first is None:
+            raise DatasetError("no camera of this frame has full hand annotations",
+                               folders[VIEW_ORDER[0]] / "meta" / f"{frame}.pkl")
+        joints_ref = apply_rigid(invert_rigid(cam_from_ref[first]), own[first])
+        intr = np.stack([np.asarray(m["camMat"], np.float64) for m in metas])
+        j2d = np.stack([project(own[v] if own[v] is not None else apply_rigid(cam_from_ref[v], joints_ref),
+                                intr[v]) for v in range(5)])
+        images = [read_image(folders[d] / "rgb" / f"{frame}.jpg") if decode else None for d in VIEW_ORDER]
+        sizes = [(im.shape[1], im.shape[0]) if im is not None else IMAGE_SIZE for im in images]
+        vis = np.stack([((j2d[v] >= -0.5) & (j2d[v] <= np.array(sizes[v]) - 0.5)).all(-1) for v in range(5)])
+        sample: dict[str, Any] = {
+            "images": images,
+            "intrinsics": intr.astype(np.float32),
+            "dist": np.zeros((5, 5), np.float32),
+            "cam_from_ref": cam_from_ref.astype(np.float32),
+            "joints_2d": j2d.astype(np.float32),
+            "joints_vis": vis.astype(np.float32),
+            "joints_ref": joints_ref.astype(np.float32),
+            "view_names": [f"{seq}{d}" for d in VIEW_ORDER],
+            "key": f"{seq}/{frame}",
+        }
+        ref_meta = metas[0]
+        if own[0] is not None and ref_meta.get("handPose") is not None:
+            pose = np.asarray(ref_meta["handPose"], np.float64).reshape(-1)
+            if pose.shape == (48,):
+                r, _ = cv2.Rodrigues(pose[:3].reshape(3, 1))
+                pose[:3] = cv2.Rodrigues(OPENGL_TO_OPENCV @ r)[0].reshape(3)
+                sample["mano_pose"] = pose.astype(np.float32)
+                sample["mano_pose_format"] = "axis_angle"
+        if ref_meta.get("handBeta") is not None and np.asarray(ref_meta["handBeta"]).size == 10:
+            sample["mano_betas"] = np.asarray(ref_meta["handBeta"], np.float32).reshape(10)
+        return sample
+
+    def reprojection_error(self, index: int) -> float:
+        """Mean distance (px) between each annotated camera's own 2D joints and the reference joints
+        projected through the calibration: near 0 only for the right ``cam_orders`` convention."""
+        s = self.load_raw(index, decode=False)
+        proj = np.stack([project(apply_rigid(s["cam_from_ref"][v], s["joints_ref"]), s["intrinsics"][v])
+                         for v in range(len(s["images"]))])
+        return float(np.linalg.norm(proj - s["joints_2d"], axis=-1).mean())

@@ -1,0 +1,85 @@
+"""The handmvnet native multi-view format (``--format native``; layout in docs/DEVELOPING.md).
+
+Wraps the raw reader of :mod:`handmvnet.data.native` (world frame) and re-bases each sample onto view
+0: ``cam_from_ref[v] = cam_from_world[v] @ inv(cam_from_world[0])``, ``joints_ref = cam_from_world[0]
+· joints_world`` (vertices likewise). Splits come from ``splits.json``; without one, every sample is
+in every split.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import DatasetError
+from . import native
+from .base import MultiViewDataset, apply_rigid, invert_rigid
+
+SPLITS = ("train", "val", "test")
+
+
+def rebase_native(raw: dict[str, Any]) -> dict[str, Any]:
+    """A raw native sample (world frame) → the schema's raw sample (view-0 frame)."""
+    cam_from_world = np.asarray(raw["cam_from_world"], np.float64)
+    ref_from_world = cam_from_world[0]
+    cam_from_ref = cam_from_world @ invert_rigid(ref_from_world)
+    cam_from_ref[0] = np.eye(4)
+    out: dict[str, Any] = {
+        "images": raw.get("images", [None] * len(cam_from_world)),
+        "intrinsics": np.asarray(raw["intrinsics"], np.float32),
+        "dist": np.asarray(raw["dist"], np.float32),
+        "cam_from_ref": cam_from_ref.astype(np.float32),
+        "joints_2d": np.asarray(raw["joints_2d"], np.float32),
+        "joints_vis": np.asarray(raw["joints_vis"], np.float32),
+        "joints_ref": apply_rigid(ref_from_world, raw["joints_world"]).astype(np.float32),
+        "view_names": list(raw.get("view_names", [])),
+        "image_paths": list(raw.get("image_paths", [])),
+        "key": str(raw["key"]),
+    }
+    if "boxes" in raw:
+        out["boxes"] = np.asarray(raw["boxes"], np.float32)
+    if "vertices_world" in raw:
+        out["vertices_ref"] = apply_rigid(ref_from_world, raw["vertices_world"]).astype(np.float32)
+    return out
+
+
+class NativeMultiView(MultiViewDataset):
+    """Samples of one split of a native dataset (``split=None``: all samples)."""
+
+    format_name = "native"
+
+    def __init__(self, root: str | Path, split: str | None = "train",
+                 views: Sequence[int | str] | None = None, transform: Any = None):
+        super().__init__(views, transform)
+        self.root, self.split = Path(root), split
+        self.meta = native.read_meta(self.root)
+        available = set(native.list_samples(self.root))
+        if (self.root / "splits.json").is_file() and split is not None:
+            splits = native.read_splits(self.root)
+            if split not in splits:
+                raise DatasetError(f"no split '{split}' (has: {', '.join(splits)})",
+                                   self.root / "splits.json")
+            ids = [native.sample_id(i) for i in splits[split]]
+            missing = [i for i in ids if i not in available]
+            if missing:
+                raise DatasetError(f"split '{split}' lists {len(missing)} sample(s) with no folder, "
+                                   f"e.g. {missing[0]}", self.root / "samples" / missing[0])
+        else:
+            ids = sorted(available)
+        self.ids = ids
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def sample_files(self, index: int) -> list[Path]:
+        folder = self.root / "samples" / self.ids[index]
+        imgs = [p for i in range(self.meta["num_views"])
+                for p in [next((folder / f"view_{i}{e}" for e in (".jpg", ".jpeg", ".png")
+                                if (folder / f"view_{i}{e}").is_file()), folder / f"view_{i}.jpg")]]
+        return [folder / "labels.npz", *imgs]
+
+    def load_raw(self, index: int, decode: bool = True) -> dict[str, Any]:
+        return rebase_native(native.read_sample(self.root, self.ids[index], decode=decode, masks=False))

@@ -1,0 +1,320 @@
+r"""Crop, resize, heatmap targets and augmentation: raw multi-view sample → network tensors.
+
+Symbols: V views, J = 21 joints, S crop size (pixels), h heatmap size (cells).
+
+* **Crop box.** Square, centred on the bounding box of a view's labelled 2D joints, side = 2 × their
+  larger extent (the paper's POEM convention, :func:`handmvnet.geometry.crops.square_box_from_points`),
+  or the source's own boxes (``box_source="given"``). The crop is resampled with one
+  ``cv2.warpAffine`` of :func:`~handmvnet.geometry.crops.crop_from_img_affine`, zero outside the image.
+* **Heatmaps.** A Gaussian of σ = ``sigma_px`` crop pixels (σ_hm = σ_px·h/S cells) centred at the
+  joint's exact sub-pixel heatmap coordinate (:func:`~handmvnet.geometry.crops.hm_from_crop`) — no
+  truncation to integers, no 3.5 px offset (PAPER.md §7 defects 2 and 5). ``heatmap_mode="area"``
+  (default) gives each cell the Gaussian's mean over the cell's area, times ``heatmap_peak``: what the
+  reference code approximates by drawing at 256 and resizing to 32, peak ≈ 0.2–0.36 for σ = 2 px,
+  S = 256, h = 32 with ``heatmap_peak=1``. ``"sample"`` evaluates the Gaussian at cell centres instead
+  (peak = ``heatmap_peak`` when the joint sits on a centre). Joints outside the crop get visibility 0
+  and an all-zero heatmap.
+* **Photometric augmentation**, independently per view: colour jitter (brightness, contrast,
+  saturation, hue), Gaussian blur, sharpness, posterise, one random erased square.
+* **Geometric augmentation**, per view: box scale and shift (the full image and K are unchanged; only
+  the box moves) and an in-plane rotation, modelled as a rotation of the camera about its optical
+  axis by θ: camera points become ``Rz(θ) p``, image pixels move by the affine ``K Rz K⁻¹`` (exact for
+  any K and radial distortion; views with tangential distortion are not rotated), K stays the K of
+  the rotated "virtual" image and ``cam_from_ref[v]`` becomes ``Rz_v cam_from_ref[v]``. View 0 is
+  rotated too, so the sample is then re-based onto view 0's new frame: ``joints_ref``,
+  ``vertices_ref`` and the MANO global rotation rotate with it (a genuine 3D rotation augmentation),
+  and ``cam_from_ref[0]`` stays the identity. Invariant (tested to 1e-3 px): projecting
+  ``joints_ref`` through the returned ``cam_from_ref``, K and distortion, then mapping into the
+  returned box, gives ``joints_2d_crop``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from scipy.special import erf
+
+from ..errors import DatasetError
+from ..geometry import crops
+from ..skeleton import WRIST
+from .base import rebase_sample
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+@dataclass
+class Augmentation:
+    """Augmentation ranges (all off when 0). Angles in degrees; shift and scale relative to box side."""
+
+    scale: float = 0.0          # box side × U(1 - scale, 1 + scale)
+    shift: float = 0.0          # box centre + U(-shift, shift) × side, per axis
+    rotation_deg: float = 0.0   # in-plane camera rotation U(-r, r)
+    rotation_prob: float = 1.0
+    brightness: float = 0.0     # factors U(1 - x, 1 + x)
+    contrast: float = 0.0
+    saturation: float = 0.0
+    hue: float = 0.0            # hue shift U(-x, x), fraction of the colour circle
+    blur_prob: float = 0.0
+    blur_sigma: tuple[float, float] = (0.1, 2.0)
+    sharpness_prob: float = 0.0
+    posterize_prob: float = 0.0
+    erase_prob: float = 0.0     # one square of area U(0.02, erase_max_area) × S²
+    erase_max_area: float = 0.1
+
+    @classmethod
+    def default_train(cls) -> Augmentation:
+        """Photometric only, like the reference code (its training recipe has no geometric part)."""
+        return cls(brightness=0.3, contrast=0.3, saturation=0.3, hue=0.05, blur_prob=0.2,
+                   sharpness_prob=0.2, posterize_prob=0.1, erase_prob=0.5)
+
+    @property
+    def geometric(self) -> bool:
+        return bool(self.scale or self.shift or self.rotation_deg)
+
+
+# ------------------------------------------------------------------------------------ pure helpers
+def boxes_from_joints(joints_2d: np.ndarray, joints_vis: np.ndarray, scale: float = 2.0) -> np.ndarray:
+    """Square boxes (V, 4) xyxy px from 2D joints (V, J, 2) and visibility (V, J): side = ``scale`` ×
+    the larger extent of the visible joints (all joints where none is visible)."""
+    pts = torch.as_tensor(np.asarray(joints_2d, np.float64))
+    vis = torch.as_tensor(np.asarray(joints_vis) > 0)
+    vis = torch.where(vis.any(-1, keepdim=True), vis, torch.ones_like(vis))
+    return crops.square_box_from_points(pts, scale=scale, valid=vis).numpy()
+
+
+def crop_affine(box: np.ndarray, size: int) -> np.ndarray:
+    """(3, 3) affine taking full-image pixels into the ``size``² crop of ``box`` (xyxy)."""
+    return crops.crop_from_img_affine(torch.as_tensor(np.asarray(box, np.float64)), size).numpy()
+
+
+def apply_affine(a: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Affine (3, 3) applied to points (..., N, 2)."""
+    return points @ a[:2, :2].T + a[:2, 2]
+
+
+def rotation_z(theta: float) -> np.ndarray:
+    """(4, 4) rotation by ``theta`` radians about the camera's optical (z) axis."""
+    c, s = np.cos(theta), np.sin(theta)
+    r = np.eye(4)
+    r[:2, :2] = [[c, -s], [s, c]]
+    return r
+
+
+def render_heatmaps(points_hm: np.ndarray, visible: np.ndarray, hm_size: int, sigma_hm: float,
+                    peak: float = 1.0, mode: str = "area") -> np.ndarray:
+    """Gaussian targets (..., J, h, h) float32 at cell coordinates ``points_hm`` (..., J, 2).
+
+    ``sigma_hm`` in cells. ``mode="sample"``: ``peak·exp(-d²/2σ²)`` at each cell centre;
+    ``"area"``: ``peak`` × the Gaussian's mean over each unit cell (separable, via erf). Joints with
+    ``visible`` (..., J) false get zeros.
+    """
+    k = np.arange(hm_size, dtype=np.float64)
+    mu = np.asarray(points_hm, np.float64)[..., None]  # (..., J, 2, 1)
+    if mode == "sample":
+        g = np.exp(-((k - mu) ** 2) / (2 * sigma_hm**2))
+    elif mode == "area":
+        s = sigma_hm * np.sqrt(2.0)
+        g = sigma_hm * np.sqrt(np.pi / 2) * (erf((k + 0.5 - mu) / s) - erf((k - 0.5 - mu) / s))
+    else:
+        raise ValueError(f"heatmap mode must be 'area' or 'sample', got {mode!r}")
+    hm = peak * g[..., 1, :, None] * g[..., 0, None, :]  # (..., J, h(y), h(x))
+    hm *= np.asarray(visible, bool)[..., None, None]
+    return hm.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------ photometric
+def photometric(img: np.ndarray, aug: Augmentation, rng: np.random.Generator) -> np.ndarray:
+    """Photometric augmentation of one uint8 (S, S, 3) RGB crop."""
+    x = img.astype(np.float32)
+    if aug.brightness:
+        x *= rng.uniform(1 - aug.brightness, 1 + aug.brightness)
+    if aug.contrast:
+        mean = (x @ np.array([0.299, 0.587, 0.114], np.float32)).mean()
+        x = (x - mean) * rng.uniform(1 - aug.contrast, 1 + aug.contrast) + mean
+    if aug.saturation:
+        gray = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
+        x = (x - gray) * rng.uniform(1 - aug.saturation, 1 + aug.saturation) + gray
+    x = np.clip(x, 0, 255)
+    if aug.hue:
+        hsv = cv2.cvtColor(x.astype(np.uint8), cv2.COLOR_RGB2HSV)
+        shift = int(round(rng.uniform(-aug.hue, aug.hue) * 180))
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + shift) % 180).astype(np.uint8)
+        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).astype(np.float32)
+    if aug.blur_prob and rng.random() < aug.blur_prob:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(*aug.blur_sigma))
+    if aug.sharpness_prob and rng.random() < aug.sharpness_prob:
+        amount = rng.uniform(0.0, 1.0)
+        x = x + amount * (x - cv2.GaussianBlur(x, (0, 0), 1.0))
+    out = np.clip(x + 0.5, 0, 255).astype(np.uint8)
+    if aug.posterize_prob and rng.random() < aug.posterize_prob:
+        bits = int(rng.integers(4, 8))
+        out &= np.uint8((0xFF << (8 - bits)) & 0xFF)
+    if aug.erase_prob and rng.random() < aug.erase_prob:
+        s = out.shape[0]
+        side = max(1, int(s * np.sqrt(rng.uniform(0.02, aug.erase_max_area))))
+        x0, y0 = rng.integers(0, s - side + 1, size=2)
+        out[y0:y0 + side, x0:x0 + side] = rng.integers(0, 256, size=3, dtype=np.uint8)
+    return out
+
+
+# -------------------------------------------------------------------------------------- transform
+class MultiViewTransform:
+    """Raw sample (:mod:`handmvnet.data.schema`) → the transformed sample of torch tensors.
+
+    Args:
+        size: crop side S in pixels (256).
+        heatmap_size: h cells (32).
+        sigma_px: Gaussian σ in crop pixels (2).
+        heatmap_peak, heatmap_mode: see :func:`render_heatmaps` and the module docstring.
+        box_source: "joints" (square box, ``box_scale`` × joint extent) or "given" (the sample's boxes).
+        augment: an :class:`Augmentation` or None (evaluation).
+        pad_views: pad to this many views (``view_mask`` False for padding) so batches have one V.
+        normalize: ImageNet normalisation of the crops (else float in [0, 1]).
+    """
+
+    def __init__(self, size: int = 256, heatmap_size: int = 32, sigma_px: float = 2.0,
+                 heatmap_peak: float = 1.0, heatmap_mode: str = "area", box_source: str = "joints",
+                 box_scale: float = 2.0, augment: Augmentation | None = None, pad_views: int | None = None,
+                 normalize: bool = True):
+        if box_source not in ("joints", "given"):
+            raise ValueError(f"box_source must be 'joints' or 'given', got {box_source!r}")
+        if heatmap_mode not in ("area", "sample"):
+            raise ValueError(f"heatmap_mode must be 'area' or 'sample', got {heatmap_mode!r}")
+        self.size, self.heatmap_size, self.sigma_px = int(size), int(heatmap_size), float(sigma_px)
+        self.heatmap_peak, self.heatmap_mode = float(heatmap_peak), heatmap_mode
+        self.box_source, self.box_scale = box_source, float(box_scale)
+        self.augment, self.pad_views, self.normalize = augment, pad_views, normalize
+
+    def __call__(self, sample: dict[str, Any], rng: np.random.Generator | None = None) -> dict[str, Any]:
+        if rng is None:
+            # torch's generator is seeded per DataLoader worker, so workers draw different augmentations.
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item()))
+        aug = self.augment
+        v = len(sample["images"])
+        s = self.size
+        k_all = np.asarray(sample["intrinsics"], np.float64)
+        dist = np.asarray(sample["dist"], np.float64)
+        j2d = np.asarray(sample["joints_2d"], np.float64)
+        vis = np.asarray(sample["joints_vis"], np.float64) > 0
+
+        # In-plane rotations: pixels move by K Rz K^-1; the camera by Rz.
+        rot = np.repeat(np.eye(4)[None], v, 0)
+        img_aff = np.repeat(np.eye(3)[None], v, 0)
+        if aug is not None and aug.rotation_deg:
+            for i in range(v):
+                if np.any(dist[i, 2:4]) or rng.random() >= aug.rotation_prob:
+                    continue
+                rot[i] = rotation_z(np.deg2rad(rng.uniform(-aug.rotation_deg, aug.rotation_deg)))
+                img_aff[i] = k_all[i] @ rot[i][:3, :3] @ np.linalg.inv(k_all[i])
+        j2d_virt = np.stack([apply_affine(img_aff[i], j2d[i]) for i in range(v)])
+
+        if self.box_source == "given":
+            if "boxes" not in sample:
+                raise DatasetError("box_source='given' but the sample has no boxes", sample.get("key"))
+            given = np.asarray(sample["boxes"], np.float64)
+            centre = np.stack([apply_affine(img_aff[i], ((given[i, :2] + given[i, 2:]) / 2)[None])[0]
+                               for i in range(v)])
+            half = (given[:, 2:] - given[:, :2]).max(-1, keepdims=True) / 2
+            boxes = np.concatenate([centre - half, centre + half], -1)
+        else:
+            boxes = boxes_from_joints(j2d_virt, vis, self.box_scale)
+        if aug is not None and (aug.scale or aug.shift):
+            centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+            side = boxes[:, 2:3] - boxes[:, 0:1]
+            side = side * rng.uniform(1 - aug.scale, 1 + aug.scale, size=(v, 1))
+            centre = centre + rng.uniform(-aug.shift, aug.shift, size=(v, 2)) * side
+            boxes = np.concatenate([centre - side / 2, centre + side / 2], -1)
+
+        crops_u8 = []
+        j2d_crop = np.zeros_like(j2d)
+        for i in range(v):
+            m = crop_affine(boxes[i], s) @ img_aff[i]
+            img = sample["images"][i]
+            crop = cv2.warpAffine(img, m[:2], (s, s), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+            if aug is not None:
+                crop = photometric(crop, aug, rng)
+            crops_u8.append(crop)
+            j2d_crop[i] = apply_affine(m, j2d[i])
+        inside = ((j2d_crop >= -0.5) & (j2d_crop <= s - 0.5)).all(-1)
+        vis_out = vis & inside
+
+        geo = dict(sample)
+        geo["cam_from_ref"] = (rot @ np.asarray(sample["cam_from_ref"], np.float64)).astype(np.float32)
+        if not np.allclose(rot[0], np.eye(4)):
+            geo = rebase_sample(geo, 0)  # view 0's rotated camera is the new reference frame
+
+        h = self.heatmap_size
+        pts_hm = crops.hm_from_crop(torch.as_tensor(j2d_crop), s, h).numpy()
+        heatmaps = render_heatmaps(pts_hm, vis_out, h, self.sigma_px * h / s, self.heatmap_peak,
+                                   self.heatmap_mode)
+
+        imgs = np.stack(crops_u8).astype(np.float32) / 255.0
+        if self.normalize:
+            imgs = (imgs - IMAGENET_MEAN) / IMAGENET_STD
+        joints_ref = np.asarray(geo["joints_ref"], np.float32)
+        out: dict[str, Any] = {
+            "images": torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))),
+            "boxes": torch.from_numpy(boxes.astype(np.float32)),
+            "intrinsics": torch.from_numpy(k_all.astype(np.float32)),
+            "dist": torch.from_numpy(dist.astype(np.float32)),
+            "cam_from_ref": torch.from_numpy(np.asarray(geo["cam_from_ref"], np.float32)),
+            "joints_2d_crop": torch.from_numpy(j2d_crop.astype(np.float32)),
+            "joints_vis": torch.from_numpy(vis_out.astype(np.float32)),
+            "heatmaps": torch.from_numpy(heatmaps),
+            "joints_ref": torch.from_numpy(joints_ref),
+            "joints_rel": torch.from_numpy(joints_ref - joints_ref[WRIST]),
+            "root_ref": torch.from_numpy(joints_ref[WRIST].copy()),
+            "view_mask": torch.ones(v, dtype=torch.bool),
+            "key": str(sample.get("key", "")),
+        }
+        for key in ("vertices_ref", "mano_pose", "mano_betas"):
+            if key in geo:
+                out[key] = torch.from_numpy(np.asarray(geo[key], np.float32))
+        if self.pad_views is not None:
+            out = pad_views(out, self.pad_views)
+        return out
+
+
+def pad_views(sample: dict[str, Any], num: int) -> dict[str, Any]:
+    """Pad a transformed sample's per-view tensors to ``num`` views (``view_mask`` False for padding).
+
+    Padding views have zero images, heatmaps, joints and visibility, identity extrinsics, view 0's K
+    and the box [0, 0, S, S]. A sample with more than ``num`` views is an error.
+    """
+    v = sample["images"].shape[0]
+    if v > num:
+        raise DatasetError(f"sample has {v} views, more than pad_views={num}", sample.get("key"))
+    if v == num:
+        return sample
+    n = num - v
+    out = dict(sample)
+    s = sample["images"].shape[-1]
+
+    def cat(key: str, fill: torch.Tensor) -> None:
+        out[key] = torch.cat([sample[key], fill.to(sample[key].dtype).expand(n, *fill.shape[1:])], 0)
+
+    cat("images", torch.zeros(1, *sample["images"].shape[1:]))
+    cat("boxes", torch.tensor([[0.0, 0.0, s, s]]))
+    cat("intrinsics", sample["intrinsics"][:1])
+    cat("dist", torch.zeros(1, 5))
+    cat("cam_from_ref", torch.eye(4)[None])
+    cat("joints_2d_crop", torch.zeros(1, *sample["joints_2d_crop"].shape[1:]))
+    cat("joints_vis", torch.zeros(1, *sample["joints_vis"].shape[1:]))
+    cat("heatmaps", torch.zeros(1, *sample["heatmaps"].shape[1:]))
+    cat("view_mask", torch.zeros(1, dtype=torch.bool))
+    return out
+
+
+def collate_multiview(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """``default_collate`` after padding every sample to the batch's largest V (``view_mask`` marks
+    real views). Samples that already share V (e.g. ``pad_views`` set) collate unchanged."""
+    vmax = max(b["images"].shape[0] for b in batch)
+    padded = [pad_views(b, vmax) for b in batch]
+    return torch.utils.data.default_collate(padded)
