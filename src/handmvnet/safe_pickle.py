@@ -7,6 +7,7 @@ allow-list and refuses everything else before it can run: a malicious file raise
 
 from __future__ import annotations
 
+import _compat_pickle
 import io
 import pickle
 from collections.abc import Callable, Iterable
@@ -75,6 +76,12 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._allowed = allowed
 
     def find_class(self, module: str, name: str) -> Any:
+        # Protocol 0-2 pickles (Python 2, e.g. MANO files) name builtins '__builtin__' etc.: check the
+        # Python 3 name the standard unpickler would map them to.
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        elif module in _compat_pickle.IMPORT_MAPPING:
+            module = _compat_pickle.IMPORT_MAPPING[module]
         key = (module, name)
         if key not in self._allowed:
             raise UnsafePickleError(f"refused to load '{module}.{name}': not an allowed type")
