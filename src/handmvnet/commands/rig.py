@@ -1,0 +1,110 @@
+"""``handmvnet rig``: show, convert and check camera rig files (JSON / YAML / aniposelib TOML)."""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "rig"
+HELP = "show, convert or check a camera rig file"
+DESCRIPTION = (
+    "Camera rig files: handmvnet .json / .yaml (top-level 'cameras' list, translations in metres) and "
+    "aniposelib calibration .toml (translations in the calibration's unit; give --units, e.g. mm). "
+    "'show' prints the cameras, 'convert' writes another format, 'check' validates and reports problems."
+)
+
+
+def _units(text: str) -> str | float:
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    units_help = "unit of the file's translations: m (default), cm, mm, or metres per unit"
+    show = sub.add_parser("show", help="print the cameras of a rig file")
+    show.add_argument("file", metavar="FILE")
+    show.add_argument("--units", type=_units, default="m", help=units_help)
+    conv = sub.add_parser("convert", help="convert a rig file (e.g. aniposelib TOML → JSON / YAML)")
+    conv.add_argument("input", metavar="IN")
+    conv.add_argument("output", metavar="OUT", help="output file; its extension picks the format")
+    conv.add_argument("--units", type=_units, default="m", help="input " + units_help)
+    conv.add_argument("--out-units", type=_units, default="m", help="output " + units_help)
+    conv.add_argument("--ref", default=None, metavar="CAM",
+                      help="re-base so this camera (name or index) is the world frame")
+    conv.add_argument("--cameras", default=None, metavar="A,B,...",
+                      help="keep only these cameras (comma-separated names or indices), in this order")
+    check = sub.add_parser("check", help="validate a rig file; exit 0 when it is usable")
+    check.add_argument("file", metavar="FILE")
+    check.add_argument("--units", type=_units, default="m", help=units_help)
+
+
+def _key(text: str) -> int | str:
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
+def _describe(rig) -> str:
+    import numpy as np
+
+    lines = [f"{len(rig)} camera(s)"]
+    head = f"{'#':>2}  {'name':<16} {'size':>11} {'fx':>9} {'fy':>9} {'cx':>8} {'cy':>8}"
+    lines.append(head + "  dist (k1 k2 p1 p2 k3)  centre (m)")
+    for i, c in enumerate(rig):
+        dist = " ".join(f"{d:.4g}" for d in c.dist)
+        centre = " ".join(f"{x:+.4f}" for x in c.center)
+        lines.append(f"{i:>2}  {c.name:<16} {f'{c.width}x{c.height}':>11} {c.fx:9.2f} {c.fy:9.2f} "
+                     f"{c.cx:8.2f} {c.cy:8.2f}  {dist}  {centre}")
+    if len(rig) > 1:
+        centres = np.stack([c.center for c in rig])
+        d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)[np.triu_indices(len(rig), 1)]
+        lines.append(f"baselines: {d.min():.4f} .. {d.max():.4f} m")
+    return "\n".join(lines)
+
+
+def _problems(rig) -> list[str]:
+    """Warnings about a valid but suspicious rig."""
+    import numpy as np
+
+    out = []
+    for c in rig:
+        if not (0 <= c.cx <= c.width and 0 <= c.cy <= c.height):
+            out.append(f"camera {c.name!r}: principal point ({c.cx:.1f}, {c.cy:.1f}) outside the "
+                       f"{c.width}x{c.height} image")
+        if not 0.5 <= c.fx / c.fy <= 2:
+            out.append(f"camera {c.name!r}: fx / fy = {c.fx / c.fy:.3f} is unusual")
+    centres = np.stack([c.center for c in rig])
+    for i in range(len(rig)):
+        for j in range(i + 1, len(rig)):
+            if np.linalg.norm(centres[i] - centres[j]) < 1e-6:
+                out.append(f"cameras {rig[i].name!r} and {rig[j].name!r} share a centre (no baseline)")
+    if len(rig) > 1 and np.linalg.norm(centres - centres.mean(0), axis=1).max() > 100:
+        out.append("camera centres are more than 100 m apart: are the translations in mm? (use --units)")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import GeometryError
+    from ..geometry import CameraRig
+
+    if args.action == "show":
+        print(_describe(CameraRig.from_file(args.file, units=args.units)))
+        return 0
+    if args.action == "check":
+        rig = CameraRig.from_file(args.file, units=args.units)
+        warnings = _problems(rig)
+        for w in warnings:
+            print(f"warning: {w}")
+        print(f"{args.file}: OK, {len(rig)} camera(s): {', '.join(rig.names)}")
+        return 0
+    rig = CameraRig.from_file(args.input, units=args.units)
+    try:
+        if args.cameras:
+            rig = rig.subset([_key(k.strip()) for k in args.cameras.split(",") if k.strip()])
+        if args.ref is not None:
+            rig = rig.rebase(_key(args.ref))
+    except GeometryError as e:
+        raise GeometryError(e.reason, args.input) from None
+    rig.to_file(args.output, units=args.out_units)
+    print(f"wrote {args.output} ({len(rig)} camera(s))")
+    return 0
