@@ -1,0 +1,157 @@
+"""The hand-model interface shared by the open template and MANO, and its output dataclass.
+
+Symbols: B batch, N vertices, F faces, J = 21 MANO21 joints, K = 16 MANO16 kinematic joints.
+Positions are metres in the model frame; rotations are local rotation matrices in the MANO16 tree
+(index 0 = global rotation about the wrist).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..errors import InputError
+from ..skeleton import MANO16_PARENTS, NUM_JOINTS, PARENTS
+from . import lbs
+
+
+@dataclass
+class HandOutput:
+    """A posed hand: ``vertices`` (B, N, 3) m, ``joints`` (B, 21, 3) m MANO21 order, ``rotations``
+    (B, 16, 3, 3) the local MANO16 rotations that posed it."""
+
+    vertices: torch.Tensor
+    joints: torch.Tensor
+    rotations: torch.Tensor
+
+
+class HandModel(nn.Module):
+    """Base class of the hand models: a skinned template on the MANO16 tree.
+
+    Buffers: ``template_vertices`` (N, 3), ``faces`` (F, 3) long, ``skin_weights`` (N, 16),
+    ``rest_joints`` (21, 3) MANO21, ``parents`` (16,) MANO16 parents. ``side`` is 'right' or 'left'.
+    ``tips_from_vertices`` tells whether fingertip joints are mesh vertices (MANO) or skeleton end
+    points (open template). ``thumb_flex_twist`` (radians) orients the thumb's rest flexion axis for IK.
+    """
+
+    side: str
+    tips_from_vertices: bool = False
+    fingertip_vertices: tuple[int, ...] = ()
+    thumb_flex_twist: float = 0.0
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, weights: torch.Tensor,
+                 joints: torch.Tensor, side: str):
+        super().__init__()
+        if side not in ("right", "left"):
+            raise InputError(f"side must be 'right' or 'left', got {side!r}")
+        self.side = side
+        self.register_buffer("template_vertices", vertices.float())
+        self.register_buffer("faces", faces.long())
+        self.register_buffer("skin_weights", weights.float())
+        self.register_buffer("rest_joints", joints.float())
+        self.register_buffer("parents", torch.tensor(MANO16_PARENTS))
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.template_vertices.shape[0])
+
+    # -- shape -------------------------------------------------------------------------------------
+    def shaped_rest(self, betas: torch.Tensor | None, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest vertices (B|1, N, 3) and rest joints (B|1, 21, 3) for ``betas`` (B, S) or None."""
+        return self.template_vertices[None], self.rest_joints[None]
+
+    def rest_from_bone_scale(self, bone_scale: torch.Tensor, model_rest: torch.Tensor) -> torch.Tensor:
+        """(B, 21, 3) rest skeleton whose 20 bones are the model's scaled by ``bone_scale`` (B, 20)
+        (child order 1..20, as :data:`handmvnet.skeleton.BONES`); directions are kept."""
+        B = bone_scale.shape[0]
+        model_rest = model_rest.expand(B, NUM_JOINTS, 3)
+        joints = [model_rest[:, 0]]
+        for c in range(1, NUM_JOINTS):
+            p = PARENTS[c]
+            joints.append(joints[p] + bone_scale[:, c - 1, None] * (model_rest[:, c] - model_rest[:, p]))
+        return torch.stack(joints, 1)
+
+    def pose_offsets(self, rotations: torch.Tensor) -> torch.Tensor | None:
+        """(B, N, 3) pose-dependent corrective offsets of the rest vertices, or None (open template)."""
+        return None
+
+    # -- forward -----------------------------------------------------------------------------------
+    def forward(self, rotations: torch.Tensor, translation: torch.Tensor | None = None,
+                betas: torch.Tensor | None = None, bone_scale: torch.Tensor | None = None,
+                rest_joints: torch.Tensor | None = None) -> HandOutput:
+        """Pose the hand by linear blend skinning.
+
+        Args:
+            rotations: (B, 16, 3, 3) local rotation matrices in the MANO16 tree (0 = global, about
+                the wrist).
+            translation: (B, 3) metres added to every output point, or None.
+            betas: (B, S) shape coefficients (MANO only; ignored by the open template).
+            bone_scale: (B, 20) factors on the model's 20 bone lengths (child order 1..20), or None.
+            rest_joints: (B, 21, 3) a wanted rest skeleton (metres, model frame) that replaces the
+                model's (overrides ``bone_scale``); the skin follows it bone by bone.
+
+        Returns:
+            :class:`HandOutput` with vertices (B, N, 3), joints (B, 21, 3) and the rotations.
+        """
+        if rotations.dim() != 4 or rotations.shape[1:] != (16, 3, 3):
+            raise InputError(f"rotations must have shape (B, 16, 3, 3), got {tuple(rotations.shape)}")
+        B = rotations.shape[0]
+        rotations = rotations.to(self.template_vertices.dtype) if not rotations.is_floating_point() \
+            else rotations
+        dtype = rotations.dtype
+        v_rest, j_model = self.shaped_rest(betas, B)
+        v_rest, j_model = v_rest.to(dtype), j_model.to(dtype)
+        if rest_joints is None and bone_scale is not None:
+            rest_joints = self.rest_from_bone_scale(bone_scale.to(dtype), j_model)
+        if rest_joints is not None:
+            rest = rest_joints.to(dtype).expand(B, NUM_JOINTS, 3)
+            shape = lbs.shape_matrices(j_model, rest)
+        else:
+            rest, shape = j_model.expand(B, NUM_JOINTS, 3), None
+        world, joints = lbs.forward_kinematics(rotations, rest)
+        T = lbs.bone_transforms(world, joints, j_model, shape)  # (B, 16, 3, 4)
+        offsets = self.pose_offsets(rotations)
+        weights = self.skin_weights.to(dtype)
+        if offsets is None and v_rest.shape[0] == 1:
+            verts = lbs.blend_fixed(self._skin_points(dtype), T)
+        else:
+            v = v_rest.expand(B, -1, 3)
+            if offsets is not None:
+                v = v + offsets
+            verts = lbs.blend(v, weights, T)
+        if self.tips_from_vertices:
+            tips = list(self.fingertip_vertices)
+            from ..skeleton import TIPS
+
+            joints = joints.clone()
+            joints[:, list(TIPS)] = verts[:, tips]
+        if translation is not None:
+            t = translation.to(dtype)[:, None, :]
+            verts, joints = verts + t, joints + t
+        return HandOutput(verts, joints, rotations)
+
+    def _skin_points(self, dtype: torch.dtype) -> torch.Tensor:
+        key = (dtype, self.template_vertices.device, self.template_vertices.data_ptr())
+        cache = getattr(self, "_skin_points_cache", None)
+        if cache is None or cache[0] != key:
+            pts = lbs.skinning_points(self.template_vertices.to(dtype), self.skin_weights.to(dtype))
+            object.__setattr__(self, "_skin_points_cache", (key, pts))
+            return pts
+        return cache[1]
+
+
+class OpenHandModel(HandModel):
+    """The embedded open template (:mod:`handmvnet.handmodel.open_template`), right or left."""
+
+    thumb_flex_twist = 0.9
+
+    def __init__(self, side: str = "right"):
+        from .open_template import open_template
+
+        if side not in ("right", "left"):
+            raise InputError(f"side must be 'right' or 'left', got {side!r}")
+        t = open_template(side)
+        super().__init__(torch.from_numpy(t.vertices), torch.from_numpy(t.faces), torch.from_numpy(t.weights),
+                         torch.from_numpy(t.joints), side)

@@ -1,0 +1,151 @@
+r"""Linear blend skinning on the 16-joint MANO tree, as small pure batched functions.
+
+Symbols: B batch, N vertices, K = 16 kinematic joints (MANO16 order, see :mod:`handmvnet.skeleton`),
+J = 21 MANO21 joints. All positions in metres, in the model frame.
+
+A hand is posed in three steps:
+
+1. Forward kinematics (:func:`forward_kinematics`): local rotations ``R_k`` (B, K, 3, 3) and a rest
+   skeleton (B, J, 3) give world rotations ``G_k = G_parent(k) R_k`` and posed joints
+   ``P_c = P_p + G_p (X_c − X_p)`` along the MANO21 bones (tips hang on their DIP joint).
+2. Per-bone transforms (:func:`bone_transforms`): bone k maps a model rest vertex ``v`` to
+   ``G_k S_k (v − X⁰_k) + P_k``, where ``S_k`` (3×3) reshapes the model's rest bone (``X⁰``) into the
+   wanted rest bone (``X``): a rotation onto the new bone direction times a scale along the bone
+   and a common scale across it. With ``X = X⁰`` and identity rotations every transform is the identity.
+3. Blending (:func:`blend_fixed` / :func:`blend`): ``v' = Σ_k w_vk T_k v`` (Eq. of LBS).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..skeleton import MANO16_PARENTS, MANO16_TO_MANO21, NUM_JOINTS, PARENTS
+from .rotations import rotation_between, safe_normalize
+
+#: Joints of each kinematic level of the MANO16 tree (root, then MCP, PIP, DIP level in MANO16 order).
+LEVELS: tuple[tuple[int, ...], ...] = ((0,), (1, 4, 7, 10, 13), (2, 5, 8, 11, 14), (3, 6, 9, 12, 15))
+#: MANO21 child joint of each MANO16 joint's bone (the root's is the middle MCP, for reference only).
+MANO16_CHILD21: tuple[int, ...] = (9,) + tuple(MANO16_TO_MANO21[k] + 1 for k in range(1, 16))
+#: The MANO21 joint whose world rotation carries each MANO21 joint's incoming bone (its parent's
+#: MANO16 joint): bone p→c is rotated by the MANO16 joint at p.
+_BONE_OWNER16: tuple[int, ...] = tuple(-1 if c == 0 else MANO16_TO_MANO21.index(PARENTS[c])
+                                       for c in range(NUM_JOINTS))
+#: Rest joint index into MANO21 of the 5 palm bones' children (the wrist's children), MANO21 order.
+PALM_CHILDREN21: tuple[int, ...] = (1, 5, 9, 13, 17)
+
+
+def forward_kinematics(rotations: torch.Tensor, rest_joints: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """World rotations (B, 16, 3, 3) and posed MANO21 joints (B, 21, 3) of a skeleton.
+
+    ``rotations`` (B, 16, 3, 3): local rotations in the MANO16 tree (index 0 = global, about the
+    wrist). ``rest_joints`` (B, 21, 3) or (21, 3): the rest skeleton (metres). The wrist stays at its
+    rest position (translation is added by the caller). Loops over the 3 finger levels only.
+    """
+    B = rotations.shape[0]
+    rest = rest_joints.expand(B, NUM_JOINTS, 3) if rest_joints.dim() == 2 else rest_joints
+    world = [None] * 16
+    world[0] = rotations[:, 0]
+    for level in LEVELS[1:]:
+        idx = list(level)
+        par = [MANO16_PARENTS[k] for k in idx]
+        g_par = torch.stack([world[p] for p in par], 1)  # (B, 5, 3, 3)
+        g = g_par @ rotations[:, idx]
+        for i, k in enumerate(idx):
+            world[k] = g[:, i]
+    G = torch.stack(world, 1)  # (B, 16, 3, 3)
+    # Joints: the bone p -> c turns with the world rotation of the MANO16 joint at p.
+    owners = torch.tensor(_BONE_OWNER16[1:], device=rest.device)
+    parents = torch.tensor(PARENTS[1:], device=rest.device)
+    bones = rest[:, 1:] - rest[:, parents]  # (B, 20, 3)
+    posed_bones = (G[:, owners] @ bones[..., None])[..., 0]  # (B, 20, 3)
+    # Accumulate along the chains: 4 levels of depth (wrist -> MCP -> PIP -> DIP -> tip).
+    joints = [None] * NUM_JOINTS
+    joints[0] = rest[:, 0]
+    for c in range(1, NUM_JOINTS):
+        joints[c] = joints[PARENTS[c]] + posed_bones[:, c - 1]
+    return G, torch.stack(joints, 1)
+
+
+def shape_matrices(model_rest: torch.Tensor, rest: torch.Tensor, min_scale: float = 0.25,
+                   max_scale: float = 4.0) -> torch.Tensor:
+    """(B, 16, 3, 3) per-bone reshaping ``S_k`` from the model's rest skeleton to a wanted one.
+
+    ``model_rest`` (B, 21, 3) or (21, 3): the skeleton the vertices are bound to (``X⁰``); ``rest``
+    (B, 21, 3): the wanted rest skeleton ``X``. The palm (root) scales uniformly by the least-squares
+    ratio ``s`` of its five wrist→MCP bones; finger bone k rotates onto its new direction and scales by
+    ``L_k / L⁰_k`` along the bone and by ``s`` across it. Ratios are clamped to
+    [``min_scale``, ``max_scale``] for the skin only (the joints never are).
+    """
+    B = rest.shape[0]
+    model_rest = model_rest.expand(B, NUM_JOINTS, 3) if model_rest.dim() == 2 else model_rest
+    palm = list(PALM_CHILDREN21)
+    b0 = model_rest[:, palm] - model_rest[:, :1]
+    b1 = rest[:, palm] - rest[:, :1]
+    s = (b0 * b1).sum((-1, -2)) / (b0 * b0).sum((-1, -2)).clamp_min(1e-12)  # (B,)
+    s = s.clamp(min_scale, max_scale)[:, None, None, None]  # (B, 1, 1, 1)
+    j16 = list(MANO16_TO_MANO21[1:])
+    c16 = list(MANO16_CHILD21[1:])
+    d0 = model_rest[:, c16] - model_rest[:, j16]  # (B, 15, 3)
+    d1 = rest[:, c16] - rest[:, j16]
+    l0 = d0.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    l1 = d1.norm(dim=-1, keepdim=True)
+    u0 = d0 / l0
+    u1 = safe_normalize(d1, u0)
+    ratio = (l1 / l0).clamp(min_scale, max_scale)[..., None]  # (B, 15, 1, 1)
+    eye = torch.eye(3, dtype=rest.dtype, device=rest.device)
+    along = u0[..., :, None] * u0[..., None, :]
+    scale = s * eye + (ratio - s) * along
+    S = rotation_between(u0, u1) @ scale  # (B, 15, 3, 3)
+    root = (s * eye).expand(B, 1, 3, 3)
+    return torch.cat([root, S], 1)
+
+
+def bone_transforms(world_rot: torch.Tensor, posed_joints: torch.Tensor, model_rest: torch.Tensor,
+                    shape: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, 16, 3, 4) affine bone transforms ``[A_k | t_k]`` mapping model rest vertices to posed ones.
+
+    ``A_k = G_k S_k`` and ``t_k = P_k − A_k X⁰_k``: ``world_rot`` (B, 16, 3, 3), ``posed_joints``
+    (B, 21, 3) the posed skeleton (before translation), ``model_rest`` (B|1, 21, 3) the model's rest
+    skeleton, ``shape`` (B, 16, 3, 3) from :func:`shape_matrices` or None (identity).
+    """
+    idx = list(MANO16_TO_MANO21)
+    A = world_rot if shape is None else world_rot @ shape
+    model_rest = model_rest if model_rest.dim() == 3 else model_rest[None]
+    x0 = model_rest[:, idx]  # (B|1, 16, 3)
+    t = posed_joints[:, idx] - (A @ x0[..., None])[..., 0]
+    return torch.cat([A, t[..., None]], -1)
+
+
+def blend_fixed(points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) skinned vertices of a shared rest mesh.
+
+    ``points`` (N, 16·4): the precomputed products ``w_vk · [v, 1]`` (see :func:`skinning_points`),
+    ``transforms`` (B, 16, 3, 4). One GEMM ``(N, 64) @ (64, 3B)`` and no (B, N, 12) intermediate.
+    """
+    B = transforms.shape[0]
+    t = transforms.permute(1, 3, 0, 2).reshape(64, B * 3)  # (16·4, B·3)
+    out = points @ t  # (N, B*3)
+    return out.reshape(-1, B, 3).permute(1, 0, 2)
+
+
+def skinning_points(vertices: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """(N, 16·4) ``w_vk · [v, 1]`` for rest vertices (N, 3) and skinning weights (N, 16)."""
+    vh = torch.cat([vertices, torch.ones_like(vertices[:, :1])], -1)  # (N, 4)
+    return (weights[:, :, None] * vh[:, None, :]).reshape(vertices.shape[0], -1)
+
+
+def blend(vertices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) skinned vertices of per-hand rest meshes ``vertices`` (B, N, 3).
+
+    ``weights`` (N, 16), ``transforms`` (B, 16, 3, 4): ``v' = Σ_k w_vk (A_k v + t_k)``.
+    """
+    B = transforms.shape[0]
+    T = (weights @ transforms.reshape(B, 16, 12)).reshape(B, -1, 3, 4)  # (B, N, 3, 4)
+    return (T[..., :3] @ vertices[..., None])[..., 0] + T[..., 3]
+
+
+def pose_features(rotations: torch.Tensor) -> torch.Tensor:
+    """(B, 135) MANO pose-blend-shape features ``vec(R_k − I)`` of joints 1..15, from (B, 16, 3, 3)."""
+    eye = torch.eye(3, dtype=rotations.dtype, device=rotations.device)
+    return (rotations[:, 1:] - eye).reshape(rotations.shape[0], -1)
