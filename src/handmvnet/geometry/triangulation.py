@@ -236,14 +236,17 @@ def triangulate_cameras(points_2d: Tensor, K: Tensor, dist: Tensor | None, cam_f
     pts = points_2d.double()
     K64, c64 = K.double(), cam_from_world.double()
     d64 = None if dist is None else dist.double()
+    w = _weights(pts, None if weights is None else weights.double())
+    # Missing points get a finite stand-in (their weight is 0): NaN through the undistortion would
+    # make the gradients of every input NaN.
+    pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
     und = undistort_points(pts, K64, d64)
     proj = projection_matrices(K64, c64)
-    w = None if weights is None else weights.double()
     if method == "dlt":
         x = triangulate(und, proj, w)
     else:
         x, inliers = triangulate_ransac(und, proj, w, threshold)
-        w = _weights(pts, w) * inliers
+        w = w * inliers
     if refine:
         x = refine_points(x, pts, K64, d64, c64, w, refine_iterations)
     return x.to(out_dtype)
