@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 import torch
 
-from ..errors import DatasetError
+from ..errors import DatasetError, InputError
+from ..io import load_npz
 from .schema import PER_VIEW_KEYS, num_views
 
 _JPEG_EOI = b"\xff\xd9"
@@ -58,6 +59,17 @@ def read_bytes(path: str | Path) -> bytes:
         raise DatasetError("file not found", path) from None
     except OSError as e:
         raise DatasetError(f"cannot read file ({e.strerror})", path) from None
+
+
+def read_npz(path: str | Path, required: Sequence[str] = (), optional: Sequence[str] = ()
+             ) -> dict[str, np.ndarray]:
+    """:func:`handmvnet.io.load_npz` (no pickles, required keys), its errors raised as DatasetError."""
+    try:
+        return load_npz(path, required, optional)
+    except DatasetError:
+        raise
+    except InputError as e:
+        raise DatasetError(e.reason, e.path) from None
 
 
 def read_image(path: str | Path) -> np.ndarray:

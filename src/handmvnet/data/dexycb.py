@@ -36,8 +36,7 @@ import numpy as np
 import yaml
 
 from ..errors import DatasetError
-from ..io import load_npz
-from .base import MultiViewDataset, invert_rigid, read_image
+from .base import MultiViewDataset, invert_rigid, read_image, read_npz
 
 SUBJECTS: tuple[str, ...] = (
     "20200709-subject-01", "20200813-subject-02", "20200820-subject-03", "20200903-subject-04",
@@ -183,7 +182,7 @@ class DexYCBMultiView(MultiViewDataset):
         for vi, serial in enumerate(serials):
             for f in range(num_frames):
                 path = seq / serial / f"labels_{f:06d}.npz"
-                j2d = load_npz(path, required=["joint_2d"])["joint_2d"]
+                j2d = read_npz(path, required=["joint_2d"], optional=["joint_3d"])["joint_2d"]
                 has_hand[vi, f] = not np.any(j2d == -1)
         for f in range(num_frames):
             views = [s for s, ok in zip(serials, has_hand[:, f]) if ok]
@@ -208,7 +207,7 @@ class DexYCBMultiView(MultiViewDataset):
         labels = []
         for s in views:
             path = seq / s / f"labels_{f:06d}.npz"
-            lab = load_npz(path, required=["joint_3d", "joint_2d", "pose_m"])
+            lab = read_npz(path, required=["joint_3d", "joint_2d", "pose_m"])
             for key, shape in (("joint_3d", (1, 21, 3)), ("joint_2d", (1, 21, 2)), ("pose_m", (1, 51))):
                 if lab[key].shape != shape:
                     raise DatasetError(f"'{key}' has shape {lab[key].shape}, expected {shape}", path)
