@@ -1,0 +1,242 @@
+"""Predictions of a trained network on a dataset split, and the paper's Table 1 row (PAPER.md §5).
+
+The metrics themselves are :mod:`handmvnet.metrics`; this module only runs the network, builds the
+mesh with the hand model, triangulates the network's own 2D joints (the DLT baseline) and formats.
+
+Symbols: N samples, V views, J = 21 joints, M mesh vertices. All 3D outputs are metres in the
+reference (view-0) camera frame, **root-relative** (the wrist subtracted), which is what the paper's
+root-relative and Procrustes columns need; the vertices are relative to the same wrist.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+#: the protocol of each dataset format; a native (e.g. synthetic) set uses the caller's choice
+FORMAT_PROTOCOLS = {"dexycb": "dexycb", "ho3d": "ho3d", "mvhand": "mvhand"}
+
+
+@dataclass
+class Predictions:
+    """Per-sample arrays (float32 NumPy) of one evaluation pass.
+
+    joints (N, J, 3) predicted, root-relative; gt_joints (N, J, 3); dlt_joints (N, J, 3) the DLT of
+    the predicted 2D joints (root-relative; NaN where fewer than 2 views) or None without cameras;
+    joints_2d (N, V, J, 2) predicted 2D joints in full-image px; vertices / gt_vertices / dlt_vertices
+    (N, M, 3) or None; keys (N,) sample keys; gt_vertex_source "dataset" or "hand model".
+    """
+
+    joints: np.ndarray
+    gt_joints: np.ndarray
+    joints_2d: np.ndarray
+    keys: list[str]
+    dlt_joints: np.ndarray | None = None
+    vertices: np.ndarray | None = None
+    gt_vertices: np.ndarray | None = None
+    dlt_vertices: np.ndarray | None = None
+    gt_vertex_source: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def dlt_joints_rel(joints_2d_crop: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Triangulate predicted 2D joints (B, V, J, 2) crop px with the batch's cameras → (B, J, 3) m,
+    root-relative, view-0 frame (NaN where a joint has fewer than two valid views)."""
+    from ..geometry.crops import img_from_crop
+    from ..geometry.triangulation import triangulate_cameras
+
+    s = int(batch["images"].shape[-1])
+    pts_img = img_from_crop(joints_2d_crop.double(), batch["boxes"].double(), s)  # (B, V, J, 2)
+    weights = batch["view_mask"].double()[..., None].expand(pts_img.shape[:-1])
+    dist = batch.get("dist")
+    joints = triangulate_cameras(pts_img, batch["intrinsics"].double(),
+                                 None if dist is None else dist.double(), batch["cam_from_ref"].double(),
+                                 weights=weights)
+    return (joints - joints[:, :1]).float()
+
+
+@torch.no_grad()
+def predict(model: nn.Module, dataset: torch.utils.data.Dataset, batch_size: int = 8,
+            device: str | torch.device = "cpu", hand_model: nn.Module | None = None, dlt: bool = True,
+            num_workers: int = 0, progress: bool = True) -> Predictions:
+    """Run ``model`` (eval mode) over ``dataset`` (transformed samples, see ``handmvnet.data.schema``).
+
+    With ``hand_model`` the predicted (and DLT) joints get a mesh by ``joints_to_mesh``; ground-truth
+    vertices come from the dataset (``vertices_ref``) when it has them with the hand model's vertex
+    count, else from the hand model fitted to the ground-truth joints (``gt_vertex_source`` says which).
+    """
+    from tqdm import tqdm
+
+    from ..data.transforms import collate_multiview
+
+    device = torch.device(device)
+    model = model.to(device).eval()
+    uses_camera = bool(getattr(model.config, "use_camera", True))
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False,
+                                         num_workers=num_workers, collate_fn=collate_multiview)
+    acc: dict[str, list[np.ndarray]] = {k: [] for k in ("joints", "gt", "j2d", "dlt", "gt_v")}
+    keys: list[str] = []
+    have_cameras = dlt
+    gt_v_from_data = True
+    from ..geometry.crops import img_from_crop
+
+    for batch in tqdm(loader, desc="evaluating", unit="batch", disable=not progress):
+        batch = _to_device(batch, device)
+        out = model(batch["images"], batch["boxes"], intrinsics=batch["intrinsics"] if uses_camera else None,
+                    cam_from_world=None, view_mask=batch["view_mask"])
+        acc["joints"].append((out.joints - out.joints[:, :1]).float().cpu().numpy())
+        acc["gt"].append(batch["joints_rel"].float().cpu().numpy())
+        s = int(batch["images"].shape[-1])
+        acc["j2d"].append(img_from_crop(out.joints_2d.float(), batch["boxes"].float(), s).cpu().numpy())
+        if have_cameras and "cam_from_ref" in batch:
+            acc["dlt"].append(dlt_joints_rel(out.joints_2d, batch).cpu().numpy())
+        else:
+            have_cameras = False
+        if "vertices_ref" in batch:
+            acc["gt_v"].append((batch["vertices_ref"] - batch["root_ref"][:, None]).float().cpu().numpy())
+        else:
+            gt_v_from_data = False
+        k = batch.get("key")
+        keys.extend([str(x) for x in k] if isinstance(k, (list, tuple)) else [str(len(keys) + i)
+                                                                             for i in range(len(out.joints))])
+    if not acc["joints"]:
+        from ..errors import DatasetError
+
+        raise DatasetError("no samples to evaluate")
+    pred = Predictions(joints=np.concatenate(acc["joints"]), gt_joints=np.concatenate(acc["gt"]),
+                       joints_2d=np.concatenate(acc["j2d"]), keys=keys,
+                       dlt_joints=np.concatenate(acc["dlt"]) if have_cameras else None)
+    if hand_model is not None:
+        pred.vertices = mesh_of(hand_model, pred.joints)
+        if pred.dlt_joints is not None:
+            pred.dlt_vertices = mesh_of(hand_model, pred.dlt_joints)
+        n_model = int(pred.vertices.shape[1])
+        if gt_v_from_data and acc["gt_v"] and np.concatenate(acc["gt_v"]).shape[1] == n_model:
+            pred.gt_vertices, pred.gt_vertex_source = np.concatenate(acc["gt_v"]), "dataset"
+        else:
+            pred.gt_vertices, pred.gt_vertex_source = mesh_of(hand_model, pred.gt_joints), "hand model"
+    return pred
+
+
+def mesh_of(hand_model: nn.Module, joints: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Vertices (N, M, 3) of the hand model fitted to joints (N, J, 3) by ``joints_to_mesh``.
+
+    Rows with non-finite joints give NaN vertices (the DLT of a joint seen in < 2 views).
+    """
+    from ..handmodel.ik import joints_to_mesh
+
+    out = []
+    j = torch.from_numpy(np.asarray(joints, np.float32))
+    bad = ~torch.isfinite(j).all(-1).all(-1)
+    j = torch.where(bad[:, None, None], torch.zeros_like(j), j)
+    with torch.no_grad():
+        for i in range(0, len(j), chunk):
+            out.append(joints_to_mesh(hand_model, j[i:i + chunk]).vertices.float())
+    v = torch.cat(out)
+    v[bad] = float("nan")
+    return v.numpy()
+
+
+def table(results: dict[str, Any], dataset: str, method: str = "HandMvNet",
+          dlt_results: dict[str, Any] | None = None, hand_model_name: str = "open",
+          gt_vertex_source: str | None = None) -> str:
+    """The Markdown Table 1 block of one evaluation (and its DLT baseline row), with notes."""
+    from ..metrics import paper_header, paper_row
+
+    lines = [paper_header("dataset", "method"), paper_row(results, dataset, method)]
+    if dlt_results is not None:
+        lines.append(paper_row(dlt_results, dataset, f"DLT of {method}'s 2D joints"))
+    rng = f"{results['auc_min_mm']:g}–{results['auc_max_mm']:g} mm, {results['auc_steps']} thresholds"
+    notes = [f"{results['num_samples']} samples; errors in mm; AUC over {rng} "
+             f"(protocol {results.get('protocol') or 'custom'})."]
+    if "mpvpe_rel_mm" in results:
+        model_text = {"open": "the open hand template (not MANO)", "mano": "MANO"}.get(hand_model_name,
+                                                                                      hand_model_name)
+        src = ("from the dataset" if gt_vertex_source == "dataset"
+               else "from the same hand model fitted to the ground-truth joints")
+        notes.append(f"Vertex columns: meshes of {model_text} by inverse kinematics; ground-truth vertices "
+                     f"{src}.")
+    return "\n".join(lines) + "\n\n" + "\n".join(notes)
+
+
+def evaluate_predictions(pred: Predictions, protocol: str | None = None) -> dict[str, Any]:
+    """:func:`handmvnet.metrics.evaluate` of the model's predictions (and of the DLT baseline).
+
+    Computed from float64 copies of the float32 arrays that :func:`save_predictions` writes, so
+    ``handmvnet metrics --pred --gt`` on those files gives the very same numbers.
+    """
+    from ..metrics import evaluate
+
+    def f64(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else np.asarray(a, np.float32).astype(np.float64)
+
+    with_v = pred.vertices is not None and pred.gt_vertices is not None
+    res = {"model": evaluate(f64(pred.joints), f64(pred.gt_joints), f64(pred.vertices) if with_v else None,
+                             f64(pred.gt_vertices) if with_v else None, protocol=protocol)}
+    if pred.dlt_joints is not None:
+        ok = np.isfinite(pred.dlt_joints).all((1, 2))
+        if with_v and pred.dlt_vertices is not None:
+            ok &= np.isfinite(pred.dlt_vertices).all((1, 2))
+        if ok.any():
+            res["dlt"] = evaluate(f64(pred.dlt_joints[ok]), f64(pred.gt_joints[ok]),
+                                  f64(pred.dlt_vertices[ok]) if with_v else None,
+                                  f64(pred.gt_vertices[ok]) if with_v else None, protocol=protocol)
+            res["dlt"]["num_failed"] = int((~ok).sum())
+    return res
+
+
+def save_predictions(pred: Predictions, path: str | Path, gt_path: str | Path | None = None) -> None:
+    """Write the predictions ``.npz`` that ``handmvnet metrics --pred`` reads (``joints``, ``vertices``;
+    plus ``joints_2d`` image px, ``dlt_joints``, ``keys``) and optionally the matching ground truth."""
+    extra: dict[str, Any] = {"joints_2d": pred.joints_2d.astype(np.float32), "keys": np.array(pred.keys)}
+    if pred.dlt_joints is not None:
+        extra["dlt_joints"] = pred.dlt_joints.astype(np.float32)
+    arrays = {"joints": pred.joints.astype(np.float32), **extra}
+    if pred.vertices is not None:
+        arrays["vertices"] = pred.vertices.astype(np.float32)
+    _savez(path, arrays)
+    if gt_path is not None:
+        gt = {"joints": pred.gt_joints.astype(np.float32), "keys": np.array(pred.keys)}
+        if pred.gt_vertices is not None and pred.vertices is not None:
+            gt["vertices"] = pred.gt_vertices.astype(np.float32)
+        _savez(gt_path, gt)
+
+
+def _savez(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    import os
+
+    from ..errors import InputError
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise InputError(f"cannot write ({e.strerror})", path) from None
+
+
+def parse_views(text: str | Sequence[int] | None) -> list[int] | None:
+    """``"0,2,4"`` → [0, 2, 4]; None stays None."""
+    from ..errors import InputError
+
+    if text is None or isinstance(text, (list, tuple)):
+        return None if text is None else [int(v) for v in text]
+    try:
+        views = [int(v) for v in str(text).replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise InputError(f"--views must be comma-separated view indices, got {text!r}") from None
+    if len(views) < 2:
+        raise InputError(f"--views needs at least 2 views, got {text!r}")
+    return views

@@ -1,0 +1,171 @@
+"""The Lightning data module, with a deterministic, resumable, rank-aware sampler.
+
+A run stopped in the middle of an epoch and resumed from ``last.ckpt`` must see exactly the batches
+the uninterrupted run would have seen. The training sampler draws epoch ``e``'s order from
+``seed + e`` alone, shards it over the DDP ranks itself (``use_distributed_sampler=False``), and its
+loader implements ``state_dict`` / ``load_state_dict`` — Lightning stores that state in the checkpoint
+and restores it, and the sampler then skips the batches already trained on.
+
+The position is counted by the module (``note_train_batch`` at the start of every training batch), not
+by the iterator, because Lightning's fetcher pre-fetches one batch ahead of the one being trained.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+
+from ..data.transforms import collate_multiview
+from .config import DataConfig
+
+
+class ResumableSampler(Sampler[int]):
+    """Per-epoch permutation from ``seed + epoch``, sharded over ``world`` ranks, resumable mid-epoch.
+
+    Each rank gets ``ceil(n / world)`` indices (the permutation is padded by wrapping, as
+    ``DistributedSampler`` does). ``skip`` indices at the start of the current epoch are left out.
+    """
+
+    def __init__(self, size: int, seed: int = 0, shuffle: bool = True, rank: int = 0, world: int = 1):
+        self.size, self.seed, self.shuffle, self.rank, self.world = size, seed, shuffle, rank, world
+        self.epoch = 0
+        self.skip = 0
+        self.per_rank = math.ceil(size / world) if size else 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Called by Lightning at each epoch start; a new epoch starts from its first index."""
+        if epoch != self.epoch:
+            self.epoch, self.skip = epoch, 0
+
+    def indices(self) -> list[int]:
+        """This rank's indices for the current epoch, before skipping."""
+        if self.shuffle:
+            order = np.random.default_rng(self.seed + self.epoch).permutation(self.size).tolist()
+        else:
+            order = list(range(self.size))
+        total = self.per_rank * self.world
+        order = (order * (total // max(len(order), 1) + 1))[:total]
+        return order[self.rank::self.world]
+
+    def __iter__(self) -> Iterator[int]:
+        idx = self.indices()[self.skip:]
+        self.skip = 0
+        return iter(idx)
+
+    def __len__(self) -> int:
+        return self.per_rank
+
+
+class ResumableDataLoader(DataLoader):
+    """A DataLoader over a :class:`ResumableSampler` whose position Lightning saves and restores."""
+
+    def __init__(self, dataset: Dataset, sampler: ResumableSampler, batch_size: int, **kwargs: Any):
+        super().__init__(dataset, batch_size=batch_size, sampler=sampler, **kwargs)
+        self.batches_started = 0
+        self._epoch_of_count = sampler.epoch
+
+    def note_batch(self) -> None:
+        """Count one training batch started in the sampler's current epoch."""
+        if self._epoch_of_count != self.sampler.epoch:
+            self._epoch_of_count, self.batches_started = self.sampler.epoch, 0
+        self.batches_started += 1
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": int(self.sampler.epoch), "batches": int(self.batches_started)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.sampler.epoch = int(state["epoch"])
+        self._epoch_of_count = self.sampler.epoch
+        self.batches_started = int(state["batches"])
+        done = self.batches_started * int(self.batch_size or 1)
+        self.sampler.skip = done if done < len(self.sampler) else 0
+
+
+def _limit(ds: Dataset, n: int | None) -> Dataset:
+    return Subset(ds, list(range(min(n, len(ds))))) if n is not None and n < len(ds) else ds
+
+
+def build_transform(cfg: DataConfig, train: bool, crop_size: int, heatmap_size: int):
+    """The sample transform (crops, heatmaps, tensors; photometric augmentation when training)."""
+    from ..config import from_dict
+    from ..data.transforms import Augmentation, MultiViewTransform
+    from ..errors import ConfigError
+
+    aug = None
+    if train and cfg.augment:
+        base = Augmentation.default_train()
+        aug = from_dict(Augmentation, {**{f: getattr(base, f) for f in base.__dataclass_fields__},
+                                       **cfg.augmentation}, prefix="data.augmentation.")
+    try:
+        return MultiViewTransform(size=crop_size, heatmap_size=heatmap_size, augment=aug, **cfg.transform)
+    except TypeError as e:
+        raise ConfigError(f"data.transform: {e}") from None
+
+
+def build_split(cfg: DataConfig, split: str, train: bool, crop_size: int, heatmap_size: int) -> Dataset:
+    """One split of the configured dataset as transformed samples (see ``handmvnet.data.schema``)."""
+    from ..data.registry import build_dataset
+
+    kwargs: dict[str, Any] = dict(cfg.options)
+    if cfg.views is not None:
+        kwargs.setdefault("views", list(cfg.views))
+    kwargs["transform"] = build_transform(cfg, train, crop_size, heatmap_size)
+    return build_dataset(cfg.format, cfg.root, split, **kwargs)
+
+
+class HandDataModule(pl.LightningDataModule):
+    """Train / val loaders of one dataset. ``datasets`` may be given directly (tests, notebooks)."""
+
+    def __init__(self, cfg: DataConfig, seed: int = 0, crop_size: int = 256,
+                 heatmap_size: int = 32, datasets: dict[str, Dataset] | None = None):
+        super().__init__()
+        self.cfg, self.seed = cfg, seed
+        self.crop_size, self.heatmap_size = crop_size, heatmap_size
+        self.datasets: dict[str, Dataset] = dict(datasets or {})
+        self._train_loader: ResumableDataLoader | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if "train" not in self.datasets:
+            ds = build_split(self.cfg, self.cfg.train_split, True, self.crop_size, self.heatmap_size)
+            self.datasets["train"] = _limit(ds, self.cfg.limit_train_samples)
+        if "val" not in self.datasets and self.cfg.val_split:
+            ds = build_split(self.cfg, self.cfg.val_split, False, self.crop_size, self.heatmap_size)
+            self.datasets["val"] = _limit(ds, self.cfg.limit_val_samples)
+
+    def _rank_world(self) -> tuple[int, int]:
+        trainer = self.trainer
+        if trainer is None:
+            return 0, 1
+        return int(trainer.global_rank), int(trainer.world_size)
+
+    def train_dataloader(self) -> ResumableDataLoader:
+        rank, world = self._rank_world()
+        ds = self.datasets["train"]
+        sampler = ResumableSampler(len(ds), seed=self.seed, shuffle=True, rank=rank, world=world)
+        self._train_loader = ResumableDataLoader(
+            ds, sampler, batch_size=self.cfg.batch_size, num_workers=self.cfg.num_workers, drop_last=False,
+            persistent_workers=self.cfg.num_workers > 0, collate_fn=collate_multiview,
+            generator=torch.Generator().manual_seed(self.seed),  # iterators must not draw from the global RNG
+        )
+        return self._train_loader
+
+    def val_dataloader(self) -> DataLoader | list:
+        ds = self.datasets.get("val")
+        if ds is None or len(ds) == 0:
+            return []
+        rank, world = self._rank_world()
+        sampler = ResumableSampler(len(ds), shuffle=False, rank=rank, world=world)
+        return DataLoader(ds, batch_size=self.cfg.val_batch_size or self.cfg.batch_size, sampler=sampler,
+                          num_workers=self.cfg.num_workers, collate_fn=collate_multiview,
+                          generator=torch.Generator().manual_seed(self.seed))
+
+    def note_train_batch(self) -> None:
+        """Called by the module at each training batch start (see the module docstring)."""
+        if self._train_loader is not None:
+            self._train_loader.note_batch()

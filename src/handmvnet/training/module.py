@@ -1,0 +1,159 @@
+"""The Lightning module: one HandMvNet network, the losses of PAPER.md §3, AdamW + MultiStepLR.
+
+The network lives under the attribute ``model`` (so its checkpoint keys carry the ``model.`` prefix),
+and ``hyper_parameters`` hold ``model_config`` (a plain dict of the network's ModelConfig) and
+``train_config`` (the resolved :class:`~handmvnet.training.config.TrainConfig` as plain data), so
+``handmvnet.load_model`` can rebuild the network from a Lightning checkpoint and a run can be resumed
+from the checkpoint alone. Everything written into a checkpoint is plain data or tensors, so the file
+loads with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import Counter
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..config import from_dict
+from .config import LossConfig, OptimConfig, ScheduleConfig
+from .losses import LossWeights, compute_losses, mpjpe_mm
+
+
+class MultiStepSchedule(torch.optim.lr_scheduler.MultiStepLR):
+    """``MultiStepLR`` whose state is plain data (its ``milestones`` Counter is stored as a dict).
+
+    A ``collections.Counter`` would make the checkpoint unloadable with ``torch.load(weights_only=True)``.
+    """
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["milestones"] = {int(k): int(v) for k, v in state["milestones"].items()}
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state = dict(state_dict)
+        state["milestones"] = Counter(state["milestones"])
+        super().load_state_dict(state)
+
+
+
+
+def _rng_state() -> dict[str, Any]:
+    """Global RNG states as tensors and plain lists (weights_only-safe)."""
+    np_state = np.random.get_state()  # noqa: NPY002 - the legacy global state is what libraries use
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
+        "python": [list(random.getstate()[1]), random.getstate()[0]],
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    keys = n["keys"].numpy().astype(np.uint32)
+    np.random.set_state(("MT19937", keys, n["pos"], n["has_gauss"], n["gauss"]))  # noqa: NPY002
+    internal, version = state["python"]
+    random.setstate((version, tuple(internal), None))
+
+
+class HandMvNetModule(pl.LightningModule):
+    """Trains a HandMvNet network.
+
+    Args:
+        model_config: plain dict of the network's ModelConfig (``handmvnet.build_model`` input).
+        train_config: the resolved TrainConfig as plain data (``config_to_dict``).
+    """
+
+    def __init__(self, model_config: dict[str, Any], train_config: dict[str, Any]):
+        super().__init__()
+        from ..network.model import build_model
+
+        self.save_hyperparameters({"model_config": model_config, "train_config": train_config})
+        self.model = build_model(model_config)
+        self.loss_cfg = from_dict(LossConfig, train_config.get("loss", {}))
+        self.optim_cfg = from_dict(OptimConfig, train_config.get("optim", {}))
+        self.schedule_cfg = from_dict(ScheduleConfig, train_config.get("schedule", {}))
+        self.uses_camera = bool(model_config.get("use_camera", True))
+        reproj = self.loss_cfg.reprojection
+        self.weights = LossWeights(
+            heatmap=self.loss_cfg.heatmap, joints_2d=self.loss_cfg.joints_2d,
+            joints_3d=self.loss_cfg.joints_3d, g2d=self.loss_cfg.g2d, p2d=self.loss_cfg.p2d,
+            reprojection=self.uses_camera if reproj is None else reproj,
+            p2d_detach=self.loss_cfg.p2d_detach, mask_outside=self.loss_cfg.mask_outside,
+            use_visibility=self.loss_cfg.use_visibility,
+        )
+        #: the latest (batch, output) of sample 0, detached on the CPU, for the picture callback
+        self.last_visual: dict[str, dict[str, Tensor]] = {}
+
+    # -- forward ------------------------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor]):
+        """Run the network on a collated batch (images (B, V, 3, S, S), boxes (B, V, 4), intrinsics).
+
+        No extrinsics are passed: the absolute root is not trained, and the losses project with the
+        batch's own ``cam_from_ref``.
+        """
+        return self.model(
+            batch["images"], batch["boxes"],
+            intrinsics=batch["intrinsics"] if self.uses_camera else None,
+            view_mask=batch.get("view_mask"),
+        )
+
+    def _step(self, batch: dict[str, Tensor], stage: str) -> dict[str, Tensor]:
+        out = self(batch)
+        terms = compute_losses(out, batch, self.weights)
+        terms["mpjpe"] = mpjpe_mm(out.joints.detach(), batch["joints_rel"])
+        bs = int(batch["images"].shape[0])
+        on_step = stage == "train"
+        for k, v in terms.items():
+            if k in ("loss", "mpjpe"):
+                continue
+            self.log(f"{stage}/{k}", v.detach(), on_step=on_step, on_epoch=True, batch_size=bs,
+                     sync_dist=not on_step)
+        self.log(f"{stage}/loss", terms["loss"].detach(), prog_bar=True, on_step=on_step, on_epoch=True,
+                 batch_size=bs, sync_dist=not on_step)
+        self.log(f"{stage}/mpjpe", terms["mpjpe"], prog_bar=True, on_step=on_step, on_epoch=True,
+                 batch_size=bs, sync_dist=not on_step)
+        self._keep_visual(stage, batch, out)
+        return terms
+
+    def _keep_visual(self, stage: str, batch: dict[str, Tensor], out) -> None:
+        self.last_visual[stage] = {
+            "images": batch["images"][0].detach().float().cpu(),
+            "gt_2d": batch["joints_2d_crop"][0].detach().float().cpu(),
+            "pred_2d": out.joints_2d[0].detach().float().cpu(),
+            "view_mask": batch["view_mask"][0].detach().float().cpu(),
+        }
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        return self._step(batch, "train")["loss"]
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        self._step(batch, "val")
+
+    # -- optimisation -------------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        o, s = self.optim_cfg, self.schedule_cfg
+        optimizer = torch.optim.AdamW(self.parameters(), lr=o.lr, weight_decay=o.weight_decay,
+                                      betas=tuple(o.betas))
+        scheduler = MultiStepSchedule(optimizer, milestones=list(s.milestones), gamma=s.gamma)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": s.interval}}
+
+    # -- exact resume -------------------------------------------------------------------------------------
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and hasattr(dm, "note_train_batch"):
+            dm.note_train_batch()
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["rng_state"] = _rng_state()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if "rng_state" in checkpoint:
+            _set_rng_state(checkpoint["rng_state"])
