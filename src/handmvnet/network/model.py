@@ -194,7 +194,7 @@ class HandMvNet(nn.Module):
 
         wrist_img = None
         if self.root_branch is not None or (cam_from_world is not None and intrinsics is not None):
-            wrist_img = img_from_crop(joints_2d[:, :, 0], boxes.float(), s)  # (B, V, 2) image px
+            wrist_img = img_from_crop(joints_2d[:, :, :1], boxes.float(), s)[:, :, 0]  # (B, V, 2) image px
             if ref != 0:
                 wrist_img = wrist_img.roll(-ref, dims=1)
         k_ref = None if intrinsics is None else intrinsics.float().roll(-ref, dims=1)
