@@ -1,0 +1,392 @@
+r"""Synthetic multi-view dataset generation: one sample = one posed hand in one scene seen by V cameras.
+
+Determinism: sample ``i`` draws everything (rig when random, pose, scene, per-view backgrounds and
+sensor effects) from ``numpy.random.default_rng([seed, i])`` and nothing else, so the output does not
+depend on the number of workers, on their scheduling or on resuming. Workers are separate processes
+(``spawn``), each with its own EGL context and hand model.
+
+Ground truth comes from the rendered geometry:
+
+* ``joints_2d`` (V, 21, 2): the 3D joints projected through each camera with its distortion
+  (:func:`handmvnet.geometry.projection.project_points`), the same model the images are warped with;
+* ``joints_vis`` (V, 21) — :func:`joint_visibility`: a joint is visible in a view when its projection
+  lies inside the image, it is in front of the camera, and within the 3×3 pixels around its projection
+  the nearest rendered surface is the hand at a depth no more than the joint's tolerance in front of the
+  joint (:data:`VIS_TOLERANCE`: joints lie inside the skin, up to ~2.5 cm deep at the wrist). So a joint
+  hidden by an occluder or by another part of the hand (self-occlusion) is invisible, and a visible
+  joint always has hand-mask pixels next to it;
+* masks: hand pixels (object id 1) of the final image; depth is the camera-frame z.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from . import poses as P
+from . import scene as S
+from .renderer import HAND_ID, Renderer, RenderOutput
+from .rigs import TARGET, SynthRig, load_rig, random_rig
+
+#: Per-joint visibility tolerance (metres): how far in front of a joint the hand surface may be.
+VIS_TOLERANCE = np.array([0.025] + [0.02, 0.015, 0.015, 0.012] + [0.02, 0.015, 0.015, 0.012] * 4)
+
+
+@dataclass
+class SynthConfig:
+    """Everything that determines a synthetic dataset (stored in meta.json under ``"synth"``).
+
+    ``rig`` a preset name, ``random`` or a rig file path; ``num_views`` V for random rigs;
+    ``image_size`` (W, H) or None for the rig's own; ``poses`` an ``.npz`` with ``joints`` (N, 21, 3)
+    metres or None for the pose prior; ``backgrounds`` a folder of images or None.
+    """
+
+    rig: str = "dexycb"
+    num_views: int = 4
+    image_size: tuple[int, int] | None = None
+    seed: int = 0
+    image_format: str = "jpg"
+    poses: str | None = None
+    backgrounds: str | None = None
+    side: str = "right"
+    occluder_probability: float = 0.5
+    table_probability: float = 0.6
+    store_vertices: bool = True
+    store_masks: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The JSON-able settings that must match when resuming."""
+        d = asdict(self)
+        d["image_size"] = list(self.image_size) if self.image_size else None
+        return d
+
+
+@dataclass
+class GeneratedSample:
+    """One generated sample, ready for :meth:`NativeWriter.write_sample`."""
+
+    images: list[bytes | np.ndarray]
+    joints_world: np.ndarray
+    joints_2d: np.ndarray
+    joints_vis: np.ndarray
+    cameras: dict[str, np.ndarray] | None
+    boxes: np.ndarray
+    vertices_world: np.ndarray | None
+    masks: list[np.ndarray] | None
+    depth: list[np.ndarray] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------- labels
+def project(rig: SynthRig, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (V, N, 2) of world points (N, 3) through every camera, with distortion, and their
+    camera-frame depths (V, N)."""
+    import torch
+
+    from ..geometry.projection import project_points, transform_points
+
+    cfw = torch.from_numpy(np.asarray(rig.cam_from_world, np.float64))
+    pts = torch.from_numpy(np.asarray(points_world, np.float64))[None].expand(rig.num_views, -1, -1)
+    cam = transform_points(cfw, pts)  # (V, N, 3)
+    uv = project_points(cam, torch.from_numpy(rig.intrinsics.astype(np.float64)),
+                        torch.from_numpy(rig.dist.astype(np.float64)))
+    return uv.numpy(), cam[..., 2].numpy()
+
+
+def joint_visibility(joints_2d: np.ndarray, joint_depth: np.ndarray, ids: np.ndarray, depth: np.ndarray,
+                     tolerance: np.ndarray = VIS_TOLERANCE, near: float = 0.02) -> np.ndarray:
+    """(J,) bool visibility of joints in one view (the rule in the module docstring).
+
+    ``joints_2d`` (J, 2) px; ``joint_depth`` (J,) camera z metres; ``ids`` (H, W) object ids and
+    ``depth`` (H, W) metres of the rendered view; ``tolerance`` (J,) metres.
+    """
+    h, w = ids.shape
+    vis = np.zeros(len(joints_2d), bool)
+    for j, ((u, v), z) in enumerate(zip(joints_2d, joint_depth)):
+        if not (z > near and -0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
+            continue
+        i0, j0 = int(round(v)), int(round(u))
+        win = (slice(max(i0 - 1, 0), i0 + 2), slice(max(j0 - 1, 0), j0 + 2))
+        hand = (ids[win] == HAND_ID) & (depth[win] >= z - tolerance[j])
+        vis[j] = bool(hand.any())
+    return vis
+
+
+def _antialias(color: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Soften the one-pixel staircase along object silhouettes (the rasteriser draws no AA)."""
+    edges = cv2.morphologyEx(ids, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    if not edges.any():
+        return color
+    soft = cv2.GaussianBlur(color, (3, 3), 0.7)
+    out = color.copy()
+    out[edges] = soft[edges]
+    return out
+
+
+# ------------------------------------------------------------------------------------------ generator
+class SampleGenerator:
+    """Makes samples of one :class:`SynthConfig` (owns a renderer and a hand model; one per process)."""
+
+    def __init__(self, config: SynthConfig, renderer: Renderer | None = None):
+        import torch
+
+        from ..handmodel import load_hand_model
+
+        self.config = config
+        self.fixed_rig = load_rig(config.rig)
+        if self.fixed_rig is not None and config.image_size is not None:
+            self.fixed_rig = self.fixed_rig.resized(tuple(config.image_size))
+        self.model = load_hand_model("open", side=config.side)
+        self.rest_joints = self.model.rest_joints.detach().cpu().numpy().astype(np.float64)
+        self.rest_vertices = self.model.template_vertices.detach().cpu().numpy().astype(np.float64)
+        self.faces = self.model.faces.detach().cpu().numpy().astype(np.int64)
+        self.axes = P.anatomical_axes(self.rest_joints, config.side)
+        self.poses = load_poses(config.poses) if config.poses else None
+        self.backgrounds = S.list_background_images(config.backgrounds)
+        self.renderer = renderer or Renderer()
+        self._torch = torch
+
+    @property
+    def num_views(self) -> int:
+        return self.fixed_rig.num_views if self.fixed_rig is not None else self.config.num_views
+
+    def rig_for(self, rng: np.random.Generator) -> SynthRig:
+        if self.fixed_rig is not None:
+            return self.fixed_rig
+        return random_rig(rng, self.config.num_views, tuple(self.config.image_size or (640, 480)))
+
+    # -- the hand ----------------------------------------------------------------------------------
+    def _pose_hand(self, rng: np.random.Generator, index: int, towards: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertices (N, 3), joints (21, 3) in a model-like frame centred at the origin, and the palm
+        normal (3,) in that frame."""
+        torch = self._torch
+        if self.poses is not None:
+            from ..handmodel.ik import joints_to_mesh
+
+            given = self.poses[index % len(self.poses)]
+            with torch.no_grad():
+                target = torch.from_numpy(given[None]).to(self.model.rest_joints.dtype)
+                out = joints_to_mesh(self.model, target)
+            verts = out.vertices[0].double().numpy()
+            joints = given.astype(np.float64)
+            glob = out.rotations[0, 0].double().numpy()
+            palm = glob @ self.axes["palm_normal"]
+            # turn the whole given hand to face the cameras like the prior's hands
+            turn = P.facing_rotation(rng, palm, towards)
+            centre = joints.mean(0)
+            return (verts - centre) @ turn.T, (joints - centre) @ turn.T, turn @ palm
+        angles = P.sample_angles(rng)
+        rot = P.angles_to_rotations(angles, self.axes)
+        glob = P.facing_rotation(rng, self.axes["palm_normal"], towards)
+        rot[0] = glob
+        scale, bones = P.sample_bone_scale(rng)
+        with torch.no_grad():
+            dt = self.model.rest_joints.dtype
+            out = self.model(torch.from_numpy(rot[None]).to(dt),
+                             bone_scale=torch.from_numpy(bones[None] * scale).to(dt))
+        verts = out.vertices[0].double().numpy()
+        joints = out.joints[0].double().numpy()
+        centre = joints.mean(0)
+        return verts - centre, joints - centre, glob @ self.axes["palm_normal"]
+
+    def _place(self, rng: np.random.Generator, rig: SynthRig, verts: np.ndarray, joints: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Translate the hand near :data:`TARGET` so that most cameras see all joints."""
+        need = int(np.ceil(0.75 * rig.num_views))
+        best, best_count = None, -1
+        for attempt in range(6):
+            jitter = rng.uniform(-0.04, 0.04, 3) * (1 - attempt / 5)
+            t = TARGET + jitter
+            uv, z = project(rig, joints + t)
+            w, h = rig.image_size[:, 0:1], rig.image_size[:, 1:2]
+            inside = ((z > 0.05) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0)
+                      & (uv[..., 1] <= h - 1))
+            count = int(inside.all(1).sum())
+            if count > best_count:
+                best, best_count = t, count
+            if count >= need:
+                break
+        return verts + best, joints + best
+
+    # -- one sample --------------------------------------------------------------------------------
+    def make(self, index: int) -> GeneratedSample:
+        """Generate sample ``index`` (a pure function of the config's seed and ``index``)."""
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, index])
+        rig = self.rig_for(rng)
+        centres = rig.camera_centres()
+        towards = (centres - TARGET).mean(0)
+        if np.linalg.norm(towards) < 1e-3:
+            towards = np.array([0.0, 0.0, 1.0])
+        verts, joints, palm = self._pose_hand(rng, index, towards)
+        verts, joints = self._place(rng, rig, verts, joints)
+
+        lighting = S.sample_lighting(rng)
+        hand = S.MeshObject(verts, self.faces, S.sample_skin(rng), HAND_ID, object_coords=self.rest_vertices)
+        objects = [hand] + S.sample_occluders(rng, joints, palm, probability=cfg.occluder_probability)
+        if rng.random() < cfg.table_probability:
+            lowest = min(float(o.vertices[:, 2].min()) for o in objects)
+            height = lowest - rng.uniform(0.003, 0.08)
+            if (centres[:, 2] > height + 0.05).all():
+                objects.append(S.table_plane(rng, height))
+
+        uv, zj = project(rig, joints)
+        uploaded = self.renderer.upload(objects)
+        images, masks, depths, vis = [], [], [], []
+        try:
+            for v in range(rig.num_views):
+                size = (int(rig.image_size[v, 0]), int(rig.image_size[v, 1]))
+                out: RenderOutput = self.renderer.render(uploaded, rig.intrinsics[v], rig.dist[v],
+                                                         rig.cam_from_world[v], size, lighting)
+                bg = S.sample_background(rng, size, self.backgrounds)
+                color = np.where(out.ids[..., None] > 0, out.color, bg)
+                color = _antialias(color, out.ids)
+                img = S.to_uint8(S.apply_sensor(rng, color))
+                images.append(self._encode(rng, img))
+                masks.append(out.ids == HAND_ID)
+                depths.append(out.depth)
+                vis.append(joint_visibility(uv[v], zj[v], out.ids, out.depth))
+        finally:
+            self.renderer.release(uploaded)
+        boxes = _boxes(uv)
+        return GeneratedSample(
+            images=images, joints_world=joints.astype(np.float32), joints_2d=uv.astype(np.float32),
+            joints_vis=np.stack(vis).astype(np.uint8),
+            cameras=None if self.fixed_rig is not None else rig.cameras(),
+            boxes=boxes, vertices_world=verts.astype(np.float32) if cfg.store_vertices else None,
+            masks=masks if cfg.store_masks else None, depth=depths)
+
+    def _encode(self, rng: np.random.Generator, img: np.ndarray) -> bytes | np.ndarray:
+        """JPEG bytes at a random quality (compression artefacts), or PNG after an occasional JPEG
+        round trip."""
+        q = S.jpeg_quality(rng)
+        bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+        if self.config.image_format == "jpg":
+            return cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, q])[1].tobytes()
+        if rng.random() < 0.3:
+            bgr = cv2.imdecode(cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, q])[1], cv2.IMREAD_COLOR)
+        return cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes()
+
+
+def _boxes(joints_2d: np.ndarray) -> np.ndarray:
+    """Square crop boxes (V, 4) around each view's projected joints (:func:`square_box_from_points`)."""
+    import torch
+
+    from ..geometry.crops import square_box_from_points
+
+    return square_box_from_points(torch.from_numpy(joints_2d.astype(np.float64))).numpy().astype(np.float32)
+
+
+def load_poses(path: str | Path) -> np.ndarray:
+    """Joints (N, 21, 3) metres from an ``.npz`` with key ``joints``."""
+    from ..io import check_points, load_npz
+
+    data = load_npz(path, required=["joints"])
+    return check_points(data["joints"], "joints", path, (None, 21, 3))
+
+
+# ------------------------------------------------------------------------------------------ dataset
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config: SynthConfig, root: str, threads: int) -> None:
+    os.environ["LP_NUM_THREADS"] = str(threads)
+    import torch
+
+    from ..data.native import NativeWriter
+
+    torch.set_num_threads(1)
+    gen = SampleGenerator(config)
+    _WORKER["gen"] = gen
+    _WORKER["writer"] = NativeWriter.open(root)
+
+
+def _worker_make(index: int) -> int:
+    write_sample(_WORKER["writer"], index, _WORKER["gen"].make(index))
+    return index
+
+
+def write_sample(writer: Any, index: int, s: GeneratedSample) -> None:
+    writer.write_sample(index, s.images, s.joints_world, s.joints_2d, s.joints_vis, cameras=s.cameras,
+                        boxes=s.boxes, vertices_world=s.vertices_world, masks=s.masks)
+
+
+def generate_dataset(config: SynthConfig, out: str | Path, samples: int, workers: int = 1,
+                     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1), progress: bool = True
+                     ) -> dict[str, Any]:
+    """Write (or complete) a native dataset of ``samples`` synthetic samples under ``out``.
+
+    Complete samples already there are kept (resume); unfinished ``.tmp-`` ones are removed and
+    redone. The folder must have been made with the same :class:`SynthConfig` (else InputError).
+    Returns {"generated": n, "skipped": n, "root": path}.
+    """
+    from ..data.native import NativeWriter, list_samples, split_ids
+
+    if samples < 1:
+        raise InputError(f"--samples must be positive, got {samples}")
+    root = Path(out)
+    meta_path = root / "meta.json"
+    if meta_path.is_file():
+        try:
+            old = json.loads(meta_path.read_text()).get("synth")
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if old != config.fingerprint():
+            raise InputError("this folder holds a dataset made with other synth settings; use a new --out "
+                             "(or the same arguments to resume)", meta_path)
+    gen = SampleGenerator(config) if workers <= 1 else None
+    fixed = gen.fixed_rig if gen else _peek_rig(config)
+    v = fixed.num_views if fixed is not None else config.num_views
+    writer = NativeWriter(root, fixed.to_camera_rig() if fixed is not None else None, v,
+                          hand_side=config.side, image_format=config.image_format,
+                          extra_meta={"synth": config.fingerprint()})
+    done = set(list_samples(root))
+    from ..data.native import sample_id
+
+    todo = [i for i in range(samples) if sample_id(i) not in done]
+    bar = _progress(len(todo), progress)
+    if todo and gen is not None:
+        for i in todo:
+            write_sample(writer, i, gen.make(i))
+            bar.update(1)
+    elif todo:
+        ctx = mp.get_context("spawn")
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(config, str(root), threads)) as pool:
+            for _ in pool.imap_unordered(_worker_make, todo, chunksize=1):
+                bar.update(1)
+    bar.close()
+    writer.write_splits(split_ids(range(samples), split_fractions, seed=config.seed))
+    return {"generated": len(todo), "skipped": samples - len(todo), "root": str(root)}
+
+
+def _peek_rig(config: SynthConfig) -> SynthRig | None:
+    rig = load_rig(config.rig)
+    if rig is not None and config.image_size is not None:
+        rig = rig.resized(tuple(config.image_size))
+    return rig
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="synth", unit="sample")

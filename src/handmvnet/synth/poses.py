@@ -1,0 +1,165 @@
+r"""A hand pose prior: anatomically limited finger angles, grasp-like synergies, global placement.
+
+Rotations are MANO16 local rotations (B, 16, 3, 3) in the hand model's convention (index 0 = global,
+then index, middle, little, ring, thumb with three joints each; see :mod:`handmvnet.skeleton`): a joint's
+rotation acts in the rest-pose-aligned frame, so a rotation about an axis measured on the *rest*
+skeleton bends that joint about that anatomical axis.
+
+Anatomical axes are derived from the model's rest joints, so they hold for any template:
+
+* ``p`` palm normal (out of the palm), from the palm triangle wrist / index MCP / little MCP, oriented
+  for the hand side (right: ``p = s × f``, with ``s`` the radial direction little → index MCP and ``f``
+  the wrist → middle-MCP direction);
+* flexion axis of a bone with rest direction ``d``: ``d × p`` (positive angles curl towards the palm);
+* abduction axis: ``p`` (spreads the finger in the palm plane); twist axis: ``d``.
+* The thumb's pad faces partly across the palm, so its "palm normal" is ``p`` turned by
+  :data:`THUMB_PAD_ANGLE` towards the ulnar side; its flexion bends across the palm (opposition).
+
+Limits (radians) are :data:`LIMITS`; a pose draws one grasp closure ``c`` ∈ [0, 1] that couples all
+fingers' flexions (MCP, PIP, DIP = ⅔ PIP), with per-finger deviations and, sometimes, single fingers
+extended or curled on their own (pointing, pinch-like poses).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..skeleton import MANO16_TO_MANO21, PARENTS
+
+#: MANO16 joints of each finger (MCP, PIP, DIP level), by finger name.
+FINGER16 = {"index": (1, 2, 3), "middle": (4, 5, 6), "little": (7, 8, 9), "ring": (10, 11, 12),
+            "thumb": (13, 14, 15)}
+#: How far the thumb's pad faces across the palm (radians).
+THUMB_PAD_ANGLE = np.deg2rad(55.0)
+
+#: (flexion lo, hi), (abduction lo, hi), (twist lo, hi) per level, radians.
+LIMITS = {
+    "mcp": ((-0.35, 1.55), (-0.35, 0.35), (-0.12, 0.12)),
+    "pip": ((0.0, 1.85), (-0.05, 0.05), (-0.06, 0.06)),
+    "dip": ((-0.1, 1.35), (-0.05, 0.05), (-0.05, 0.05)),
+    "thumb_cmc": ((-0.35, 1.0), (-0.45, 0.75), (-0.3, 0.3)),
+    "thumb_mcp": ((-0.15, 1.0), (-0.12, 0.12), (-0.1, 0.1)),
+    "thumb_ip": ((-0.3, 1.4), (-0.05, 0.05), (-0.05, 0.05)),
+}
+#: Rest-spread direction of each finger's abduction (index to the radial side, little to the ulnar).
+_SPREAD = {"index": 1.0, "middle": 0.2, "ring": -0.6, "little": -1.2}
+
+
+def rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation about unit ``axis`` (3,) by ``angle`` radians."""
+    a = np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def anatomical_axes(rest_joints: np.ndarray, side: str = "right") -> dict[str, np.ndarray]:
+    """Per MANO16 finger joint (1..15) the flexion, abduction and twist axes (15, 3) each, and the palm
+    frame (``palm_normal``, ``radial``, ``distal`` (3,)), from rest MANO21 joints (21, 3)."""
+    j = np.asarray(rest_joints, np.float64)
+    distal = _unit(j[9] - j[0])
+    radial = j[5] - j[17]
+    radial = _unit(radial - distal * (radial @ distal))
+    palm = np.cross(radial, distal) if side == "right" else np.cross(distal, radial)
+    flex, abd, twist = np.zeros((15, 3)), np.zeros((15, 3)), np.zeros((15, 3))
+    children = {p: c for c, p in enumerate(PARENTS) if p >= 0 and c not in (5, 9, 13, 17, 1)}
+    thumb_palm = _unit(np.cos(THUMB_PAD_ANGLE) * palm - np.sin(THUMB_PAD_ANGLE) * radial)
+    for k in range(1, 16):
+        j21 = MANO16_TO_MANO21[k]
+        d = _unit(j[children[j21]] - j[j21])
+        n = thumb_palm if k >= 13 else palm
+        n = _unit(n - d * (n @ d))
+        flex[k - 1] = _unit(np.cross(d, n))
+        abd[k - 1] = n
+        twist[k - 1] = d
+    return {"flexion": flex, "abduction": abd, "twist": twist, "palm_normal": palm, "radial": radial,
+            "distal": distal}
+
+
+def _level_name(finger: str, level: int) -> str:
+    if finger == "thumb":
+        return ("thumb_cmc", "thumb_mcp", "thumb_ip")[level]
+    return ("mcp", "pip", "dip")[level]
+
+
+def sample_angles(rng: np.random.Generator) -> dict[int, tuple[float, float, float]]:
+    """(flexion, abduction, twist) radians for each MANO16 finger joint 1..15, within :data:`LIMITS`.
+
+    One grasp closure couples all fingers; each finger deviates from it, and with some probability a
+    finger is set on its own (extended or curled). DIP follows ⅔ of PIP (tendon coupling).
+    """
+    closure = float(rng.beta(0.9, 1.1))
+    spread = float(rng.uniform(-0.2, 1.0)) * (1.0 - 0.8 * closure)
+    out: dict[int, tuple[float, float, float]] = {}
+    for name, joints in FINGER16.items():
+        c = np.clip(closure + rng.normal(0, 0.12), 0, 1)
+        if rng.random() < 0.2:
+            c = float(rng.choice([rng.uniform(0, 0.15), rng.uniform(0.8, 1.0)]))
+        if name == "thumb":
+            flex = [np.interp(c, [0, 1], [-0.1, 0.8]) + rng.normal(0, 0.15),
+                    np.interp(c, [0, 1], [0.0, 0.7]) + rng.normal(0, 0.1),
+                    np.interp(c, [0, 1], [0.0, 1.0]) + rng.normal(0, 0.15)]
+            abd = [rng.uniform(-0.3, 0.7), rng.normal(0, 0.05), 0.0]
+        else:
+            pip = np.interp(c, [0, 1], [0.05, 1.6]) + rng.normal(0, 0.12)
+            flex = [np.interp(c, [0, 1], [-0.1, 1.3]) + rng.normal(0, 0.15), pip,
+                    0.67 * pip + rng.normal(0, 0.08)]
+            abd = [_SPREAD[name] * 0.25 * spread + rng.normal(0, 0.05), 0.0, 0.0]
+        for level, k in enumerate(joints):
+            lim = LIMITS[_level_name(name, level)]
+            out[k] = (float(np.clip(flex[level], *lim[0])), float(np.clip(abd[level], *lim[1])),
+                      float(np.clip(rng.normal(0, lim[2][1] / 2), *lim[2])))
+    return out
+
+
+def angles_to_rotations(angles: dict[int, tuple[float, float, float]], axes: dict[str, np.ndarray]
+                        ) -> np.ndarray:
+    """MANO16 local rotations (16, 3, 3) from (flexion, abduction, twist) per joint; root = identity.
+
+    Each joint's rotation is twist, then abduction, then flexion (``R = R_flex R_abd R_twist``).
+    """
+    rot = np.tile(np.eye(3), (16, 1, 1))
+    for k, (f, a, t) in angles.items():
+        rot[k] = (rodrigues(axes["flexion"][k - 1], f) @ rodrigues(axes["abduction"][k - 1], a)
+                  @ rodrigues(axes["twist"][k - 1], t))
+    return rot
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random (3, 3) rotation."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def facing_rotation(rng: np.random.Generator, palm_normal: np.ndarray, towards: np.ndarray,
+                    cone: float = np.deg2rad(75.0)) -> np.ndarray:
+    """A global rotation (3, 3) turning the rest palm normal to within ``cone`` of ``towards`` (3,)
+    (or of its opposite, showing the back of the hand, with probability 0.35), random spin about it."""
+    target = _unit(np.asarray(towards, np.float64)) * (-1.0 if rng.random() < 0.35 else 1.0)
+    # a direction within the cone around target
+    perp = np.cross(target, rng.normal(size=3))
+    perp = _unit(perp)
+    theta = np.arccos(1 - rng.random() * (1 - np.cos(cone)))
+    want = np.cos(theta) * target + np.sin(theta) * perp
+    n = _unit(np.asarray(palm_normal, np.float64))
+    axis = np.cross(n, want)
+    s, c = np.linalg.norm(axis), float(n @ want)
+    align = rodrigues(axis / s, np.arctan2(s, c)) if s > 1e-9 else (np.eye(3) if c > 0 else rodrigues(
+        np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0]), np.pi))
+    return rodrigues(want, rng.uniform(-np.pi, np.pi)) @ align
+
+
+def sample_bone_scale(rng: np.random.Generator) -> tuple[float, np.ndarray]:
+    """A global hand scale (0.85–1.15) and per-bone length factors (20,) (±6 %, per finger ±4 %)."""
+    global_scale = float(rng.uniform(0.85, 1.15))
+    per_finger = rng.normal(1.0, 0.04, 5)
+    bones = np.clip(rng.normal(1.0, 0.06, 20) * np.repeat(per_finger, 4), 0.85, 1.15)
+    return global_scale, bones

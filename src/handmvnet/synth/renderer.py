@@ -1,0 +1,418 @@
+r"""An offscreen OpenGL rasteriser (moderngl, headless EGL) for pinhole and distorted OpenCV cameras.
+
+Each view is rendered into one framebuffer with three colour targets and a depth buffer:
+
+* ``color`` (H, W, 3) float32 in [0, 1]: Blinn-Phong shaded, procedurally textured surfaces;
+* ``ids`` (H, W) uint8: the object id of the nearest surface (0 = nothing, see :class:`MeshObject`);
+* ``depth`` (H, W) float32: the camera-frame z of the nearest surface in metres (``inf`` = nothing).
+
+Projection follows OpenCV exactly: a camera-frame point (x, y, z) lands on pixel coordinate
+``u = fx·x/z + s·y/z + cx``, ``v = fy·y/z + cy``, where the centre of pixel (i, j) is at (i, j) and v
+grows downwards (the convention of :mod:`handmvnet.geometry.crops`). The clip-space matrix of
+:func:`projection_matrix` maps that point to window coordinate ``u + 0.5``; since GL's window rows and
+``Framebuffer.read`` both start at y = 0, row 0 of the array read back is image row v = 0 — no flip.
+
+Lens distortion (OpenCV's k1, k2, p1, p2, k3) cannot be done by a linear projection, so a distorted
+view is rendered as a pinhole image with the same focal lengths over a field just large enough to cover
+every undistorted ray of the output image, then resampled with ``cv2.remap`` through the distortion
+model (:class:`DistortionWarp`). Depth and ids are resampled with nearest-neighbour lookups, so they
+stay exact surface values.
+
+On a CPU machine the context is Mesa's llvmpipe; ``LP_NUM_THREADS`` (set before the first context is
+created) chooses how many threads it rasterises with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+#: Object ids written to the ``ids`` target.
+BACKGROUND_ID, HAND_ID, OCCLUDER_ID, BACKDROP_ID = 0, 1, 2, 3
+
+MAX_LIGHTS = 4
+
+#: Procedural surface patterns understood by the fragment shader.
+PATTERNS = {"mottled": 0, "checker": 1, "stripes": 2, "wood": 3, "plain": 4}
+
+_VERTEX_SHADER = """
+#version 330
+uniform mat4 u_cam_from_world;
+uniform mat4 u_proj;
+in vec3 in_pos;
+in vec3 in_normal;
+in vec3 in_obj;
+out vec3 v_world;
+out vec3 v_normal;
+out vec3 v_obj;
+out float v_z;
+void main() {
+    vec4 cam = u_cam_from_world * vec4(in_pos, 1.0);
+    v_world = in_pos;
+    v_normal = in_normal;
+    v_obj = in_obj;
+    v_z = cam.z;
+    gl_Position = u_proj * cam;
+}
+"""
+
+_FRAGMENT_SHADER = """
+#version 330
+in vec3 v_world;
+in vec3 v_normal;
+in vec3 v_obj;
+in float v_z;
+uniform vec3 u_cam_pos;
+uniform vec3 u_ambient;
+uniform int u_num_lights;
+uniform vec3 u_light_dir[4];
+uniform vec3 u_light_col[4];
+uniform vec3 u_color;
+uniform vec3 u_color2;
+uniform float u_spec;
+uniform float u_shininess;
+uniform float u_spec_var;
+uniform int u_pattern;
+uniform float u_tex_scale;
+uniform float u_tex_strength;
+uniform float u_wrap;
+uniform float u_object_id;
+uniform vec3 u_seed;
+layout(location = 0) out vec4 f_color;
+layout(location = 1) out float f_id;
+layout(location = 2) out float f_depth;
+
+float hash(vec3 p) {
+    p = fract(p * 0.3183099 + vec3(0.71, 0.113, 0.419));
+    p *= 17.0;
+    return fract(p.x * p.y * p.z * (p.x + p.y + p.z));
+}
+float vnoise(vec3 x) {
+    vec3 i = floor(x);
+    vec3 f = fract(x);
+    f = f * f * (3.0 - 2.0 * f);
+    return mix(mix(mix(hash(i + vec3(0, 0, 0)), hash(i + vec3(1, 0, 0)), f.x),
+                   mix(hash(i + vec3(0, 1, 0)), hash(i + vec3(1, 1, 0)), f.x), f.y),
+               mix(mix(hash(i + vec3(0, 0, 1)), hash(i + vec3(1, 0, 1)), f.x),
+                   mix(hash(i + vec3(0, 1, 1)), hash(i + vec3(1, 1, 1)), f.x), f.y), f.z);
+}
+float fbm(vec3 x) {
+    float a = 0.5, s = 0.0;
+    for (int k = 0; k < 4; ++k) { s += a * vnoise(x); x = x * 2.03 + vec3(1.7, 9.2, 3.1); a *= 0.5; }
+    return s / 0.9375;
+}
+void main() {
+    vec3 p = v_obj * u_tex_scale + u_seed;
+    float t;
+    if (u_pattern == 0) {
+        t = fbm(p);
+    } else if (u_pattern == 1) {
+        vec3 c = floor(p);
+        t = mod(c.x + c.y + c.z, 2.0);
+    } else if (u_pattern == 2) {
+        t = step(0.5, fract(p.x + 0.3 * fbm(p * 0.5)));
+    } else if (u_pattern == 3) {
+        t = fract(length(p.xy) * 1.5 + 2.0 * fbm(p * 0.7));
+    } else {
+        t = 0.0;
+    }
+    float grain = fbm(p * 6.0 + vec3(5.0));
+    vec3 albedo = mix(u_color, u_color2, t) * (1.0 + u_tex_strength * (grain - 0.5));
+    vec3 n = normalize(v_normal);
+    vec3 view = normalize(u_cam_pos - v_world);
+    if (dot(n, view) < 0.0) n = -n;  // two-sided: open meshes and back faces are shaded too
+    float spec_k = u_spec * (1.0 - u_spec_var + 2.0 * u_spec_var * fbm(p * 3.0 + vec3(11.0)));
+    vec3 lit = u_ambient * albedo;
+    for (int k = 0; k < 4; ++k) {
+        if (k >= u_num_lights) break;
+        vec3 l = -normalize(u_light_dir[k]);
+        float ndl = dot(n, l);
+        float diff = max((ndl + u_wrap) / (1.0 + u_wrap), 0.0);  // wrap lighting: soft, skin-like falloff
+        vec3 h = normalize(l + view);
+        float spec = ndl > 0.0 ? pow(max(dot(n, h), 0.0), u_shininess) : 0.0;
+        lit += u_light_col[k] * (albedo * diff + spec_k * spec);
+    }
+    f_color = vec4(pow(clamp(lit, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+    f_id = u_object_id / 255.0;
+    f_depth = v_z;
+}
+"""
+
+
+@dataclass
+class Material:
+    """Surface appearance: two colours mixed by a procedural ``pattern`` plus fine grain and specular.
+
+    Colours are linear RGB in [0, 1]; ``tex_scale`` is pattern cycles per metre of object coordinates.
+    """
+
+    color: tuple[float, float, float] = (0.8, 0.6, 0.5)
+    color2: tuple[float, float, float] = (0.7, 0.5, 0.4)
+    pattern: str = "mottled"
+    tex_scale: float = 60.0
+    tex_strength: float = 0.15
+    specular: float = 0.2
+    shininess: float = 20.0
+    specular_variation: float = 0.3
+    wrap: float = 0.0
+    seed: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class Lighting:
+    """Ambient light plus up to four directional lights.
+
+    ``directions`` (L, 3) world-frame directions the light travels in (from the light to the scene);
+    ``colors`` (L, 3) linear RGB intensities; ``ambient`` (3,).
+    """
+
+    ambient: tuple[float, float, float] = (0.3, 0.3, 0.3)
+    directions: np.ndarray = field(default_factory=lambda: np.array([[0.0, 0.3, 1.0]]))
+    colors: np.ndarray = field(default_factory=lambda: np.array([[0.8, 0.8, 0.8]]))
+
+
+@dataclass
+class MeshObject:
+    """A triangle mesh in the world frame.
+
+    ``vertices`` (N, 3) metres, world frame; ``faces`` (F, 3) vertex indices; ``normals`` (N, 3)
+    (computed from the faces when None); ``object_coords`` (N, 3) the coordinates the procedural texture
+    is evaluated at (e.g. the rest-pose vertices, so the texture moves with the skin; default the
+    vertices); ``object_id`` the value written to the ``ids`` target (1 hand, 2 occluder, 3 backdrop).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    material: Material = field(default_factory=Material)
+    object_id: int = HAND_ID
+    normals: np.ndarray | None = None
+    object_coords: np.ndarray | None = None
+
+
+@dataclass
+class RenderOutput:
+    """One rendered view: ``color`` (H, W, 3) float32 [0, 1], ``ids`` (H, W) uint8, ``depth`` (H, W)
+    float32 camera z in metres (``inf`` where nothing was drawn)."""
+
+    color: np.ndarray
+    ids: np.ndarray
+    depth: np.ndarray
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (N, 3) of a mesh with ``vertices`` (N, 3), ``faces`` (F, 3)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    face_n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # (F, 3), length = 2·area
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], face_n)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.maximum(length, 1e-12)
+
+
+def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
+    """The (4, 4) GL clip-from-camera matrix for OpenCV intrinsics ``K`` (3, 3) of a W×H image.
+
+    Camera-frame points (OpenCV axes) go to clip space such that window x = u + 0.5, window y = v + 0.5
+    with (u, v) the OpenCV pixel coordinates; depth maps [near, far] metres to NDC [-1, 1].
+    """
+    fx, s, cx = K[0, 0], K[0, 1], K[0, 2]
+    fy, cy = K[1, 1], K[1, 2]
+    p = np.zeros((4, 4))
+    p[0] = [2 * fx / width, 2 * s / width, (2 * cx + 1) / width - 1, 0]
+    p[1] = [0, 2 * fy / height, (2 * cy + 1) / height - 1, 0]
+    p[2] = [0, 0, (far + near) / (far - near), -2 * far * near / (far - near)]
+    p[3] = [0, 0, 1, 0]
+    return p
+
+
+class DistortionWarp:
+    """Resample a pinhole rendering into the image of an OpenCV camera with distortion.
+
+    For every output pixel centre the undistorted ray is found (``cv2.undistortPointsIter``); the pinhole
+    image that is rendered keeps ``K``'s focal lengths and skew, with its principal point and size chosen so
+    that all those rays fall inside it (at most ``max_scale`` times the output size; rays beyond come out
+    black). ``render_K`` (3, 3) and ``render_size`` (W', H') describe that pinhole image.
+    """
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray, size: tuple[int, int], max_scale: float = 2.0):
+        w, h = size
+        K = np.asarray(K, dtype=np.float64)
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        pix = np.stack([uu.ravel(), vv.ravel()], -1)[:, None, :]
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+        norm = cv2.undistortPointsIter(pix, K, np.asarray(dist, np.float64).reshape(-1), None, None,
+                                       criteria).reshape(h, w, 2)
+        # pinhole pixels of the rays with K's focal lengths, before choosing the principal point
+        px = K[0, 0] * norm[..., 0] + K[0, 1] * norm[..., 1]
+        py = K[1, 1] * norm[..., 1]
+        pad = 2.0
+        lo_x = max(px.min() - pad, K[0, 2] - max_scale * w / 2)
+        hi_x = min(px.max() + pad, K[0, 2] + max_scale * w / 2)
+        lo_y = max(py.min() - pad, K[1, 2] - max_scale * h / 2)
+        hi_y = min(py.max() + pad, K[1, 2] + max_scale * h / 2)
+        self.render_K = K.copy()
+        self.render_K[0, 2] = -np.floor(lo_x)
+        self.render_K[1, 2] = -np.floor(lo_y)
+        self.render_size = (int(np.ceil(hi_x) - np.floor(lo_x)) + 1, int(np.ceil(hi_y) - np.floor(lo_y)) + 1)
+        self.map_x = (px + self.render_K[0, 2]).astype(np.float32)
+        self.map_y = (py + self.render_K[1, 2]).astype(np.float32)
+
+    def apply(self, out: RenderOutput) -> RenderOutput:
+        """Warp a :class:`RenderOutput` rendered with ``render_K`` / ``render_size`` into the output image."""
+        color = cv2.remap(out.color, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        ids = cv2.remap(out.ids, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        depth = cv2.remap(out.depth, self.map_x, self.map_y, cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=float("inf"))
+        return RenderOutput(color=color, ids=ids, depth=depth)
+
+
+def _has_distortion(dist: np.ndarray | None) -> bool:
+    return dist is not None and bool(np.any(np.abs(np.asarray(dist)) > 0))
+
+
+class Renderer:
+    """Headless moderngl renderer. One instance owns one GL context; use one per process.
+
+    ``backend`` is passed to ``moderngl.create_standalone_context`` ("egl" for headless machines;
+    None lets moderngl choose).
+    """
+
+    def __init__(self, backend: str | None = "egl", near: float = 0.02, far: float = 20.0):
+        import moderngl
+
+        kwargs = {"backend": backend} if backend else {}
+        self.ctx = moderngl.create_standalone_context(**kwargs)
+        self.prog = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self.near, self.far = near, far
+        self._fbos: dict[tuple[int, int], tuple] = {}
+        self._warps: dict[bytes, DistortionWarp] = {}
+
+    # -- resources -------------------------------------------------------------------------------------
+    def _framebuffer(self, size: tuple[int, int]):
+        if size not in self._fbos:
+            if len(self._fbos) > 8:  # random rigs: do not keep every size ever seen
+                for fbo, *textures in self._fbos.values():
+                    fbo.release()
+                    for t in textures:
+                        t.release()
+                self._fbos.clear()
+            color = self.ctx.texture(size, 4, dtype="f1")
+            ids = self.ctx.texture(size, 1, dtype="f1")
+            depth = self.ctx.texture(size, 1, dtype="f4")
+            zbuf = self.ctx.depth_renderbuffer(size)
+            fbo = self.ctx.framebuffer(color_attachments=[color, ids, depth], depth_attachment=zbuf)
+            self._fbos[size] = (fbo, color, ids, depth, zbuf)
+        return self._fbos[size][0]
+
+    def _warp(self, K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> DistortionWarp:
+        key = (np.asarray(K, np.float64).tobytes() + np.asarray(dist, np.float64).tobytes()
+               + bytes(str(size), "ascii"))
+        if key not in self._warps:
+            if len(self._warps) > 32:
+                self._warps.clear()
+            self._warps[key] = DistortionWarp(K, dist, size)
+        return self._warps[key]
+
+    def upload(self, objects: list[MeshObject]) -> list:
+        """Upload meshes once for rendering them from several cameras; release with :meth:`release`."""
+        uploaded = []
+        for obj in objects:
+            v = np.asarray(obj.vertices, dtype=np.float32)
+            f = np.asarray(obj.faces, dtype=np.int32)
+            n = obj.normals if obj.normals is not None else vertex_normals(v, f)
+            o = obj.object_coords if obj.object_coords is not None else v
+            data = np.concatenate([v, np.asarray(n, np.float32), np.asarray(o, np.float32)], 1)
+            vbo = self.ctx.buffer(np.ascontiguousarray(data, dtype=np.float32).tobytes())
+            ibo = self.ctx.buffer(np.ascontiguousarray(f).tobytes())
+            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_obj")],
+                                        index_buffer=ibo, index_element_size=4)
+            uploaded.append((obj, vao, vbo, ibo))
+        return uploaded
+
+    @staticmethod
+    def release(uploaded: list) -> None:
+        """Free the GL buffers of :meth:`upload`."""
+        for _, vao, vbo, ibo in uploaded:
+            vao.release()
+            vbo.release()
+            ibo.release()
+
+    # -- drawing ---------------------------------------------------------------------------------------
+    def _set_lighting(self, lighting: Lighting) -> None:
+        dirs = np.zeros((MAX_LIGHTS, 3), np.float32)
+        cols = np.zeros((MAX_LIGHTS, 3), np.float32)
+        d = np.asarray(lighting.directions, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
+        c = np.asarray(lighting.colors, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
+        dirs[: len(d)], cols[: len(c)] = d, c
+        self.prog["u_num_lights"].value = len(d)
+        self.prog["u_light_dir"].write(dirs.tobytes())
+        self.prog["u_light_col"].write(cols.tobytes())
+        self.prog["u_ambient"].value = tuple(float(x) for x in lighting.ambient)
+
+    def _set_material(self, m: Material, object_id: int) -> None:
+        p = self.prog
+        p["u_color"].value = tuple(float(x) for x in m.color)
+        p["u_color2"].value = tuple(float(x) for x in m.color2)
+        p["u_pattern"].value = PATTERNS[m.pattern]
+        p["u_tex_scale"].value = float(m.tex_scale)
+        p["u_tex_strength"].value = float(m.tex_strength)
+        p["u_spec"].value = float(m.specular)
+        p["u_shininess"].value = float(m.shininess)
+        p["u_spec_var"].value = float(m.specular_variation)
+        p["u_wrap"].value = float(m.wrap)
+        p["u_seed"].value = tuple(float(x) for x in m.seed)
+        p["u_object_id"].value = float(object_id)
+
+    def render_pinhole(self, uploaded: list, K: np.ndarray, cam_from_world: np.ndarray,
+                       size: tuple[int, int], lighting: Lighting) -> RenderOutput:
+        """Render uploaded meshes through a pinhole camera.
+
+        ``K`` (3, 3) intrinsics in pixels; ``cam_from_world`` (4, 4) rigid transform (OpenCV axes);
+        ``size`` (W, H) pixels.
+        """
+        import moderngl
+
+        w, h = int(size[0]), int(size[1])
+        fbo = self._framebuffer((w, h))
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.ctx.enable(moderngl.DEPTH_TEST)
+        self.ctx.disable(moderngl.CULL_FACE)
+        proj = projection_matrix(np.asarray(K, np.float64), w, h, self.near, self.far)
+        cfw = np.asarray(cam_from_world, np.float64)
+        self.prog["u_proj"].write(proj.T.astype(np.float32).tobytes())  # GL wants column-major
+        self.prog["u_cam_from_world"].write(cfw.T.astype(np.float32).tobytes())
+        cam_pos = -cfw[:3, :3].T @ cfw[:3, 3]
+        self.prog["u_cam_pos"].value = tuple(float(x) for x in cam_pos)
+        self._set_lighting(lighting)
+        for obj, vao, _, _ in uploaded:
+            self._set_material(obj.material, obj.object_id)
+            vao.render(moderngl.TRIANGLES)
+        color = np.frombuffer(fbo.read(components=3, attachment=0), np.uint8).reshape(h, w, 3)
+        ids = np.frombuffer(fbo.read(components=1, attachment=1), np.uint8).reshape(h, w)
+        depth = np.frombuffer(fbo.read(components=1, attachment=2, dtype="f4"), np.float32).reshape(h, w)
+        depth = np.where(ids > 0, depth, np.float32(np.inf))
+        return RenderOutput(color=color.astype(np.float32) / 255.0, ids=ids.copy(), depth=depth)
+
+    def render(self, uploaded: list, K: np.ndarray, dist: np.ndarray | None, cam_from_world: np.ndarray,
+               size: tuple[int, int], lighting: Lighting) -> RenderOutput:
+        """Render uploaded meshes through an OpenCV camera with optional distortion ``dist`` (5,)."""
+        if not _has_distortion(dist):
+            return self.render_pinhole(uploaded, K, cam_from_world, size, lighting)
+        warp = self._warp(K, dist, (int(size[0]), int(size[1])))
+        out = self.render_pinhole(uploaded, warp.render_K, cam_from_world, warp.render_size, lighting)
+        return warp.apply(out)
+
+    def close(self) -> None:
+        """Release the GL context."""
+        for fbo, *textures in self._fbos.values():
+            fbo.release()
+            for t in textures:
+                t.release()
+        self._fbos.clear()
+        self.prog.release()
+        self.ctx.release()
