@@ -1,0 +1,1 @@
+"""Evaluation: predictions of a trained network and the paper's Table 1 row (metrics in handmvnet.metrics)."""

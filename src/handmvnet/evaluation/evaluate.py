@@ -141,7 +141,7 @@ def mesh_of(hand_model: nn.Module, joints: np.ndarray, chunk: int = 256) -> np.n
     j = torch.where(bad[:, None, None], torch.zeros_like(j), j)
     with torch.no_grad():
         for i in range(0, len(j), chunk):
-            out.append(joints_to_mesh(hand_model, j[i:i + chunk]).vertices.float())
+            out.append(joints_to_mesh(hand_model, j[i:i + chunk], check_side=False).vertices.float())
     v = torch.cat(out)
     v[bad] = float("nan")
     return v.numpy()
@@ -240,3 +240,81 @@ def parse_views(text: str | Sequence[int] | None) -> list[int] | None:
     if len(views) < 2:
         raise InputError(f"--views needs at least 2 views, got {text!r}")
     return views
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` → CUDA when available, else CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def build_eval_dataset(data: str | Path, format: str, split: str, views: list[int] | None,
+                       crop_size: int, heatmap_size: int, options: dict[str, Any] | None = None):
+    """The split as transformed samples without augmentation (crop boxes from the ground-truth 2D joints,
+    the paper's protocol)."""
+    from ..data.registry import build_dataset
+    from ..data.transforms import MultiViewTransform
+    from ..errors import DatasetError
+
+    if not Path(data).exists():
+        raise DatasetError("dataset folder not found", data)
+    transform = MultiViewTransform(size=crop_size, heatmap_size=heatmap_size, augment=None)
+    return build_dataset(format, data, split, views=views, transform=transform, **(options or {}))
+
+
+def run_eval(checkpoint: str | Path, data: str | Path, format: str = "native", split: str = "test",
+             views: str | Sequence[int] | None = None, protocol: str | None = None,
+             mano_dir: str | Path | None = None, vertices: bool = True, dlt: bool = True,
+             batch_size: int = 8, workers: int = 0, device: str = "auto", limit: int | None = None,
+             json_out: str | Path | None = None, predictions_out: str | Path | None = None,
+             gt_out: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """What ``handmvnet eval`` does; returns {"results", "table", "predictions", "written"}."""
+    import json
+
+    from ..errors import InputError
+    from ..network.checkpoint import load_model
+
+    view_list = parse_views(views)
+    protocol = protocol or FORMAT_PROTOCOLS.get(format, "dexycb")
+    from ..metrics import resolve_thresholds
+
+    resolve_thresholds(protocol)
+    model = load_model(checkpoint)
+    ds = build_eval_dataset(data, format, split, view_list, int(model.config.input_size),
+                            int(model.heatmap_size))
+    if limit is not None:
+        ds = torch.utils.data.Subset(ds, list(range(min(limit, len(ds)))))
+    if len(ds) == 0:
+        raise InputError(f"split '{split}' has no samples", data)
+    hand_model, hm_name = None, None
+    if vertices:
+        from ..handmodel import load_hand_model
+
+        hm_name = "mano" if mano_dir else "open"
+        hand_model = load_hand_model(hm_name, mano_dir=mano_dir)
+    pred = predict(model, ds, batch_size=batch_size, device=resolve_device(device), hand_model=hand_model,
+                   dlt=dlt, num_workers=workers, progress=progress)
+    res = evaluate_predictions(pred, protocol)
+    name = Path(str(data)).name or str(data)
+    md = table(res["model"], f"{format}:{name}", "HandMvNet", res.get("dlt"), hm_name or "open",
+               pred.gt_vertex_source)
+    info = {"checkpoint": str(checkpoint), "data": str(data), "format": format, "split": split,
+            "views": view_list, "protocol": protocol, "hand_model": hm_name,
+            "gt_vertices": pred.gt_vertex_source, **res}
+    written: dict[str, str] = {}
+    if predictions_out is not None:
+        save_predictions(pred, predictions_out, gt_out)
+        written["predictions"] = str(predictions_out)
+        if gt_out is not None:
+            written["gt"] = str(gt_out)
+    elif gt_out is not None:
+        save_predictions(pred, Path(gt_out).with_name(Path(gt_out).stem + "_pred.npz"), gt_out)
+        written["gt"] = str(gt_out)
+    if json_out is not None:
+        try:
+            Path(json_out).write_text(json.dumps(info, indent=2) + "\n")
+        except OSError as e:
+            raise InputError(f"cannot write JSON ({e.strerror})", json_out) from None
+        written["json"] = str(json_out)
+    return {"results": info, "table": md, "predictions": pred, "written": written}

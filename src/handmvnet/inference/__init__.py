@@ -1,0 +1,1 @@
+"""Inference on per-camera image folders or videos: box tracking, drawing, mesh export and overlays."""
