@@ -55,3 +55,35 @@ def cv_project(points: np.ndarray, camera: Camera) -> np.ndarray:
     out, _ = cv2.projectPoints(points.reshape(-1, 1, 3), rvec, camera.cam_from_world[:3, 3], camera.K,
                                np.array(camera.dist))
     return out[:, 0]
+
+
+#: An aniposelib calibration (translations in mm; [cam_10] tests numeric section order).
+ANIPOSE = """\
+[cam_0]
+name = "left"
+size = [ 1280, 1024,]
+matrix = [ [ 1200.5, 0.0, 640.25,], [ 0.0, 1201.0, 512.5,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.21, 0.05, 0.001, -0.0005,]
+rotation = [ 0.1, -0.2, 0.3,]
+translation = [ 100.0, -50.0, 900.0,]
+
+[cam_10]
+name = "ten"
+size = [ 640, 480,]
+matrix = [ [ 500.0, 0.0, 320.0,], [ 0.0, 500.0, 240.0,], [ 0.0, 0.0, 1.0,],]
+distortions = [ 0.0, 0.0, 0.0, 0.0, 0.0,]
+rotation = [ 0.0, 1.5, 0.0,]
+translation = [ 0.0, 0.0, 0.0,]
+
+[cam_2]
+name = "right"
+size = [ 1280, 1024,]
+matrix = [ [ 1190.0, 0.0, 630.0,], [ 0.0, 1189.0, 500.0,], [ 0.0, 0.0, 1.0,],]
+distortions = [ -0.2, 0.04, 0.0, 0.0, 0.01,]
+rotation = [ -0.5, 0.4, 0.05,]
+translation = [ -300.0, 20.0, 950.0,]
+
+[metadata]
+adjusted = false
+error = 0.31
+"""

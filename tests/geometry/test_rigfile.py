@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import yaml
-from _geomfix import random_rig
+from _geomfix import ANIPOSE, random_rig
 
 from handmvnet.errors import GeometryError, InputError
 from handmvnet.geometry import CameraRig
@@ -60,35 +60,6 @@ def test_hand_written_json_with_defaults(tmp_path):
     assert CameraRig.from_file(path, units="mm")[0].cam_from_world[0, 3] == pytest.approx(0.0005)
 
 
-ANIPOSE = """\
-[cam_0]
-name = "left"
-size = [ 1280, 1024,]
-matrix = [ [ 1200.5, 0.0, 640.25,], [ 0.0, 1201.0, 512.5,], [ 0.0, 0.0, 1.0,],]
-distortions = [ -0.21, 0.05, 0.001, -0.0005,]
-rotation = [ 0.1, -0.2, 0.3,]
-translation = [ 100.0, -50.0, 900.0,]
-
-[cam_10]
-name = "ten"
-size = [ 640, 480,]
-matrix = [ [ 500.0, 0.0, 320.0,], [ 0.0, 500.0, 240.0,], [ 0.0, 0.0, 1.0,],]
-distortions = [ 0.0, 0.0, 0.0, 0.0, 0.0,]
-rotation = [ 0.0, 1.5, 0.0,]
-translation = [ 0.0, 0.0, 0.0,]
-
-[cam_2]
-name = "right"
-size = [ 1280, 1024,]
-matrix = [ [ 1190.0, 0.0, 630.0,], [ 0.0, 1189.0, 500.0,], [ 0.0, 0.0, 1.0,],]
-distortions = [ -0.2, 0.04, 0.0, 0.0, 0.01,]
-rotation = [ -0.5, 0.4, 0.05,]
-translation = [ -300.0, 20.0, 950.0,]
-
-[metadata]
-adjusted = false
-error = 0.31
-"""
 
 
 def test_read_aniposelib_toml(tmp_path):
