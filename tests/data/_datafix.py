@@ -76,7 +76,8 @@ def ring_cameras(v: int, radius: float = 0.6, target=(0.0, 0.0, 0.0), seed: int 
     return np.stack(cams)
 
 
-def intrinsics(w: int = 640, h: int = 480, f: float = 600.0, jitter: float = 0.0, seed: int = 0) -> np.ndarray:
+def intrinsics(w: int = 640, h: int = 480, f: float = 600.0, jitter: float = 0.0,
+               seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return np.array([[f + rng.uniform(-jitter, jitter), 0, w / 2 + rng.uniform(-jitter, jitter)],
                      [0, f + rng.uniform(-jitter, jitter), h / 2 + rng.uniform(-jitter, jitter)],

@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 import yaml
 from _datafix import (
-    image, intrinsics, inv, middle_mcp_bone, posed_hand, project, reprojection_px, ring_cameras, transform,
+    image,
+    intrinsics,
+    inv,
+    middle_mcp_bone,
+    posed_hand,
+    project,
+    reprojection_px,
+    ring_cameras,
+    transform,
     write_jpeg,
 )
 

@@ -26,7 +26,8 @@ def raw_sample(v: int = 4, seed: int = 0, w: int = 320, h: int = 240) -> dict:
         dist[3, 2:4] = [0.002, -0.001]
     cam_from_ref = cam_from_world @ inv(cam_from_world[0])
     joints_ref = transform(cam_from_world[0], joints_world)
-    j2d = np.stack([project_dist(ks[i], dist[i], transform(cam_from_world[i], joints_world)) for i in range(v)])
+    j2d = np.stack([project_dist(ks[i], dist[i], transform(cam_from_world[i], joints_world))
+                    for i in range(v)])
     images = [(image(w, h, seed=10 + i, points=j2d[i]) // 1) for i in range(v)]
     for i in range(v):  # dark background, white joint dots
         im = images[i]
@@ -75,7 +76,8 @@ def test_reprojection_invariant(aug):
         bones = np.linalg.norm(out["joints_ref"][1:].numpy() - out["joints_ref"][[0]].numpy(), axis=-1)
         bones_raw = np.linalg.norm(raw["joints_ref"][1:] - raw["joints_ref"][[0]], axis=-1)
         np.testing.assert_allclose(bones, bones_raw, atol=1e-5)
-        np.testing.assert_allclose(out["joints_rel"].numpy(), (out["joints_ref"] - out["joints_ref"][0]).numpy())
+        rel = (out["joints_ref"] - out["joints_ref"][0]).numpy()
+        np.testing.assert_allclose(out["joints_rel"].numpy(), rel)
         if aug is not None and seed == 0:
             assert not np.allclose(out["joints_ref"].numpy(), raw["joints_ref"], atol=1e-4)  # rotated
 
