@@ -35,8 +35,11 @@ def make_inputs(b: int, v: int, s: int = 64, seed: int = 0) -> dict[str, torch.T
     side = 100 + 80 * torch.rand(b, v, 1, generator=g)
     k = torch.tensor([[600.0, 0, 320], [0, 610.0, 240], [0, 0, 1]]).repeat(b, v, 1, 1)
     k[..., 0, 0] += 30 * torch.rand(b, v, generator=g)
-    return {"images": torch.randn(b, v, 3, s, s, generator=g),
-            "boxes": torch.cat([x0, y0, x0 + side, y0 + side], -1), "intrinsics": k}
+    return {
+        "images": torch.randn(b, v, 3, s, s, generator=g),
+        "boxes": torch.cat([x0, y0, x0 + side, y0 + side], -1),
+        "intrinsics": k,
+    }
 
 
 def rig(b: int, v: int, seed: int = 0) -> torch.Tensor:
@@ -44,7 +47,9 @@ def rig(b: int, v: int, seed: int = 0) -> torch.Tensor:
     mats = []
     for i in range(v):
         a = 2 * torch.pi * i / v + 0.1 * seed
-        centre = torch.tensor([0.6 * torch.sin(torch.tensor(a)), 0.1 * (i % 2), -0.6 * torch.cos(torch.tensor(a))])
+        centre = torch.tensor(
+            [0.6 * torch.sin(torch.tensor(a)), 0.1 * (i % 2), -0.6 * torch.cos(torch.tensor(a))]
+        )
         z = -centre / centre.norm()
         x = torch.linalg.cross(torch.tensor([0.0, 1.0, 0.0]), z)
         x = x / x.norm()
@@ -84,8 +89,12 @@ def test_every_parameter_gets_a_gradient():
             torch.nn.init.uniform_(m.weight, 0.5, 1.5)
     inp = make_inputs(2, 3)
     out = model(**inp, cam_from_world=rig(2, 3))
-    loss = (out.joints.square().sum() + out.joints_2d.mean() + out.heatmaps.square().mean()
-            + out.root_branch.square().sum())
+    loss = (
+        out.joints.square().sum()
+        + out.joints_2d.mean()
+        + out.heatmaps.square().mean()
+        + out.root_branch.square().sum()
+    )
     loss.backward()
     for name, p in model.named_parameters():
         assert p.grad is not None, name
@@ -187,8 +196,11 @@ def test_checkpoint_round_trip(tiny, tmp_path):
     assert raw["format"] == "handmvnet" and raw["version"] == 1 and raw["epoch"] == 3
     assert not list(tmp_path.glob("*.tmp"))
     # a Lightning checkpoint of ``handmvnet train``: config in hyper_parameters, "model." prefix
-    light = {"state_dict": {f"model.{k}": v for k, v in raw["state_dict"].items()},
-             "hyper_parameters": {"model_config": raw["model_config"]}, "epoch": 1}
+    light = {
+        "state_dict": {f"model.{k}": v for k, v in raw["state_dict"].items()},
+        "hyper_parameters": {"model_config": raw["model_config"]},
+        "epoch": 1,
+    }
     torch.save(light, tmp_path / "l.ckpt")
     with torch.no_grad():
         c = handmvnet.load_model(tmp_path / "l.ckpt")(**inp)
@@ -201,8 +213,12 @@ def test_load_model_errors(tmp_path, tiny):
     (tmp_path / "junk.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="junk.ckpt"):
         handmvnet.load_model(tmp_path / "junk.ckpt")
-    raw = {"format": "handmvnet", "version": 1, "model_config": to_dict(tiny.config),
-           "state_dict": {k: v for k, v in tiny.state_dict().items() if not k.startswith("decoder")}}
+    raw = {
+        "format": "handmvnet",
+        "version": 1,
+        "model_config": to_dict(tiny.config),
+        "state_dict": {k: v for k, v in tiny.state_dict().items() if not k.startswith("decoder")},
+    }
     torch.save(raw, tmp_path / "partial.ckpt")
     with pytest.raises(InputError, match="missing"):
         handmvnet.load_model(tmp_path / "partial.ckpt")
@@ -241,12 +257,28 @@ def test_config_errors(tmp_path):
 
 def test_presets_load_and_reference_counts():
     names = list_presets()
-    for want in ("dexycb_handmvnet", "dexycb_handmvnet_hr", "dexycb_handmvnet_wo_cam", "dexycb_handmvnet_hr_wo_cam",
-                 "ho3d_handmvnet", "ho3d_handmvnet_wo_cam", "ho3d_handmvnet_hr_wo_cam", "mvhand_handmvnet",
-                 "mvhand_handmvnet_wo_cam", "mvhand_handmvnet_hr_wo_cam", "paper_reference", "cpu_small", "cpu_tiny"):
+    for want in (
+        "dexycb_handmvnet",
+        "dexycb_handmvnet_hr",
+        "dexycb_handmvnet_wo_cam",
+        "dexycb_handmvnet_hr_wo_cam",
+        "ho3d_handmvnet",
+        "ho3d_handmvnet_wo_cam",
+        "ho3d_handmvnet_hr_wo_cam",
+        "mvhand_handmvnet",
+        "mvhand_handmvnet_wo_cam",
+        "mvhand_handmvnet_hr_wo_cam",
+        "paper_reference",
+        "cpu_small",
+        "cpu_tiny",
+    ):
         assert want in names
     views = {n: model_config_from(n).num_views for n in names}
-    assert views["ho3d_handmvnet"] == 5 and views["mvhand_handmvnet_wo_cam"] == 4 and views["dexycb_handmvnet"] == 8
+    assert (
+        views["ho3d_handmvnet"] == 5
+        and views["mvhand_handmvnet_wo_cam"] == 4
+        and views["dexycb_handmvnet"] == 8
+    )
     # the reference code's counts (PAPER §2 and reference_state_dicts)
     paper = handmvnet.build_model("dexycb_handmvnet")
     assert paper.num_parameters() == 21_482_040

@@ -18,8 +18,9 @@ from handmvnet.network.sampler import PointSampler, sample_points
 
 def gaussian_logits(centres: torch.Tensor, h: int, w: int, sigma: float) -> torch.Tensor:
     """Log of a Gaussian (N, J, h, w) centred at cell coordinates centres (N, J, 2)."""
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
-                            indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
+    )
     cx, cy = centres[..., 0, None, None], centres[..., 1, None, None]
     return -((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * sigma**2)
 
@@ -75,6 +76,7 @@ def test_sample_rescales_to_each_level():
     """Levels of 64/32/16/8 cells over one 256 crop, each holding the same linear function of the crop
     pixel (bilinear sampling reproduces it exactly): sampling from 32-cell coordinates must return the
     function's value at the crop point on every level (the reference's defect 3 would not)."""
+
     def level(s: int) -> torch.Tensor:
         centres = (torch.arange(s, dtype=torch.float64) + 0.5) * 256 / s - 0.5  # crop px of cell centres
         yy, xx = torch.meshgrid(centres, centres, indexing="ij")
@@ -148,10 +150,14 @@ def manual_block(blk: AttentionBlock, q_in, kv_in, key_mask=None):
     if key_mask is not None:
         logits = logits.masked_fill(~key_mask[:, None, None, :], float("-inf"))
     att = torch.einsum("bhqk,bkhd->bqhd", logits.softmax(-1), v).flatten(-2)
-    x = torch.nn.functional.layer_norm(att @ blk.to_out.weight.T + blk.to_out.bias + q_in, q_in.shape[-1:],
-                                       blk.norm1.weight, blk.norm1.bias)
+    x = torch.nn.functional.layer_norm(
+        att @ blk.to_out.weight.T + blk.to_out.bias + q_in, q_in.shape[-1:], blk.norm1.weight, blk.norm1.bias
+    )
     f = torch.nn.functional.layer_norm(x, x.shape[-1:], blk.ff_norm.weight, blk.ff_norm.bias)
-    f = torch.nn.functional.gelu(f @ blk.ff_fc1.weight.T + blk.ff_fc1.bias) @ blk.ff_fc2.weight.T + blk.ff_fc2.bias
+    f = (
+        torch.nn.functional.gelu(f @ blk.ff_fc1.weight.T + blk.ff_fc1.bias) @ blk.ff_fc2.weight.T
+        + blk.ff_fc2.bias
+    )
     return torch.nn.functional.layer_norm(f + x, x.shape[-1:], blk.norm2.weight, blk.norm2.bias)
 
 
@@ -172,7 +178,7 @@ def test_fusion_matches_hand_computation(layers):
     for blk in fus.layers[:n_pre]:
         h = manual_block(blk, h, h, km)
     h = manual_block(fus.layers[n_pre], h[:, :21], h[:, 21:], km[:, 21:])
-    for blk in fus.layers[n_pre + 1:]:
+    for blk in fus.layers[n_pre + 1 :]:
         h = manual_block(blk, h, h)
     assert got.shape == (2, 21, 12)
     assert torch.allclose(got, h, atol=1e-5)
