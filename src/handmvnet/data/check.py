@@ -1,0 +1,153 @@
+"""``handmvnet datasets check``: validate a dataset tree, count samples per split, draw samples."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import DatasetError, InputError
+from ..skeleton import BONES
+from .registry import FORMAT_SPLITS, FORMATS, build_dataset
+from .schema import validate_raw_sample
+
+#: Sample counts of the full public releases (for the report; a fixture or partial download differs).
+EXPECTED_COUNTS: dict[str, dict[str, int]] = {
+    "dexycb": {"train": 25387, "val": 1412, "test": 4951},
+    "dexycb-tar": {"train": 25387, "test": 4951},
+    "ho3d": {"train": 9087, "test": 2706},
+    "ho3d-tar": {"train": 9087, "test": 2706},
+    "mvhand": {"train": 15417, "val": 1927, "test": 3856},
+}
+
+
+@dataclass
+class CheckReport:
+    """Counts per split and every problem found, as (path or None, message)."""
+
+    format: str
+    root: Path
+    counts: dict[str, int] = field(default_factory=dict)
+    problems: list[tuple[str | None, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def add(self, err: InputError) -> None:
+        item = (None if err.path is None else str(err.path), err.reason)
+        if item not in self.problems:
+            self.problems.append(item)
+
+    def lines(self, max_problems: int = 50) -> list[str]:
+        out = [f"dataset {self.root} (format {self.format})"]
+        for split, n in self.counts.items():
+            exp = EXPECTED_COUNTS.get(self.format, {}).get(split)
+            out.append(f"  {split}: {n} samples" + (f" (full release: {exp})" if exp is not None else ""))
+        out += [f"  note: {n}" for n in self.notes]
+        if self.problems:
+            out.append(f"{len(self.problems)} problem(s):")
+            for path, msg in self.problems[:max_problems]:
+                out.append(f"  {path}: {msg}" if path else f"  {msg}")
+            if len(self.problems) > max_problems:
+                out.append(f"  ... and {len(self.problems) - max_problems} more")
+        else:
+            out.append("no problems found")
+        return out
+
+
+def check_dataset(root: str | Path, format: str, splits: Sequence[str] | None = None, decode: bool = False,
+                  progress: Callable[[str, int, int], None] | None = None, **kwargs: Any) -> CheckReport:
+    """Build every split of ``format`` on ``root`` and verify each sample's files and labels.
+
+    ``decode`` fully decodes every image (slow) instead of the cheap completeness check. ``kwargs`` go
+    to the adapters. Problems are collected, not raised.
+    """
+    if format not in FORMATS:
+        raise DatasetError(f"unknown dataset format '{format}' (expected one of {', '.join(FORMATS)})")
+    report = CheckReport(format, Path(root))
+    if not Path(root).exists():
+        report.add(DatasetError("dataset folder not found", root))
+        return report
+    for split in splits or FORMAT_SPLITS[format]:
+        try:
+            ds = build_dataset(format, root, split, **kwargs)
+        except InputError as e:
+            report.add(e)
+            continue
+        report.counts[split] = len(ds)
+        for i in range(len(ds)):
+            try:
+                if decode:
+                    validate_raw_sample(ds.load_raw(i, decode=True), getattr(ds, "root", root))
+                else:
+                    ds.verify(i)
+            except InputError as e:
+                report.add(e)
+            if progress is not None:
+                progress(split, i + 1, len(ds))
+        if format == "ho3d" and len(ds):
+            try:
+                errs = [ds.reprojection_error(i) for i in range(min(len(ds), 5))]  # type: ignore[attr-defined]
+                report.notes.append(
+                    f"{split}: per-camera annotations vs calibration ({ds.convention} cam_orders): "  # type: ignore[attr-defined]
+                    f"mean {np.mean(errs):.2f} px over {len(errs)} samples (large = wrong convention)")
+            except InputError:
+                pass
+    return report
+
+
+def _draw(crop: np.ndarray, joints: np.ndarray, vis: np.ndarray) -> np.ndarray:
+    import cv2
+
+    img = np.ascontiguousarray(crop)
+    colours = [(255, 255, 255), (255, 64, 64), (64, 255, 64), (64, 128, 255), (255, 255, 64), (255, 64, 255)]
+    for p, c in BONES:
+        if vis[p] > 0 and vis[c] > 0:
+            col = colours[1 + (c - 1) // 4]
+            cv2.line(img, tuple(int(round(x)) for x in joints[p]), tuple(int(round(x)) for x in joints[c]),
+                     col, 1, cv2.LINE_AA)
+    for j in range(len(joints)):
+        if vis[j] > 0:
+            cv2.circle(img, tuple(int(round(x)) for x in joints[j]), 2,
+                       colours[0 if j == 0 else 1 + (j - 1) // 4], -1, cv2.LINE_AA)
+    return img
+
+
+def show_samples(root: str | Path, format: str, out: str | Path, num: int = 4, split: str | None = None,
+                 size: int = 192, **kwargs: Any) -> Path:
+    """Write a PNG grid (one row per sample, one column per view) of crops with their 2D joints drawn."""
+    import cv2
+
+    from .transforms import MultiViewTransform
+
+    t = MultiViewTransform(size=size, heatmap_size=max(size // 8, 1), normalize=False)
+    ds = None
+    for sp in [split] if split else FORMAT_SPLITS[format]:
+        ds = build_dataset(format, root, sp, transform=t, **kwargs)
+        if len(ds):
+            break
+    if ds is None or not len(ds):
+        raise DatasetError("no samples to show", root)
+    idx = np.linspace(0, len(ds) - 1, min(num, len(ds))).round().astype(int)
+    rows = []
+    vmax = 0
+    for i in idx:
+        s = ds[int(i)]
+        crops = (s["images"].permute(0, 2, 3, 1).numpy() * 255).clip(0, 255).astype(np.uint8)
+        drawn = [_draw(c, s["joints_2d_crop"][v].numpy(), s["joints_vis"][v].numpy())
+                 for v, c in enumerate(crops)]
+        cv2.putText(drawn[0], str(s["key"])[-24:], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 0), 1)
+        rows.append(drawn)
+        vmax = max(vmax, len(drawn))
+    blank = np.zeros((size, size, 3), np.uint8)
+    grid = np.concatenate([np.concatenate(r + [blank] * (vmax - len(r)), 1) for r in rows], 0)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
+        raise InputError("cannot write image", out)
+    return out
