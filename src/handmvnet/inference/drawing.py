@@ -43,10 +43,12 @@ def draw_skeleton(image: np.ndarray, joints_2d: np.ndarray, color: tuple[int, in
 
 
 def render_mesh_overlay(image: np.ndarray, vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray,
-                        color: tuple[int, int, int] = (170, 190, 255), alpha: float = 0.6) -> np.ndarray:
+                        dist: np.ndarray | None = None, color: tuple[int, int, int] = (170, 190, 255),
+                        alpha: float = 0.6) -> np.ndarray:
     """Blend a flat-shaded mesh over ``image`` (H, W, 3) RGB uint8, in place; returns it.
 
-    ``vertices_cam`` (N, 3) metres in this camera's frame (OpenCV axes), ``faces`` (F, 3), ``K`` (3, 3).
+    ``vertices_cam`` (N, 3) metres in this camera's frame (OpenCV axes), ``faces`` (F, 3), ``K`` (3, 3),
+    ``dist`` (5,) OpenCV distortion or None (vertices are projected like the 2D joints, with distortion).
     Faces are filled with ``cv2.fillConvexPoly`` from far to near (painter's algorithm), shaded by the
     angle between their normal and the viewing ray; faces behind the camera are dropped.
     """
@@ -55,7 +57,16 @@ def render_mesh_overlay(image: np.ndarray, vertices_cam: np.ndarray, faces: np.n
     if len(v) == 0 or len(f) == 0:
         return image
     z = v[:, 2]
-    uv = (v[:, :2] / np.clip(z, 1e-6, None)[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    if dist is not None and np.any(dist):
+        import torch
+
+        from ..geometry.projection import project_points
+
+        safe = np.where(z[:, None] > 1e-3, v, [0.0, 0.0, 1.0])
+        uv = project_points(torch.from_numpy(safe), torch.as_tensor(K, dtype=torch.float64),
+                            torch.as_tensor(dist, dtype=torch.float64)).numpy()
+    else:
+        uv = (v[:, :2] / np.clip(z, 1e-6, None)[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     tri = v[f]  # (F, 3, 3)
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True).clip(1e-12)
