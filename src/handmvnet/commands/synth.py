@@ -1,0 +1,80 @@
+"""``handmvnet synth``: render a synthetic multi-view hand dataset in the native format."""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "synth"
+HELP = "render a synthetic multi-view hand dataset (native format)"
+DESCRIPTION = (
+    "Render posed hands (open template) in random scenes seen by a camera rig and write a native "
+    "dataset (docs/native_format.md). Deterministic for a seed, parallel, resumable: re-running with the "
+    "same arguments skips complete samples and finishes interrupted ones."
+)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH (e.g. 640x480), got {text!r}") from None
+    if w < 8 or h < 8:
+        raise argparse.ArgumentTypeError(f"image size must be at least 8x8, got {text!r}")
+    return w, h
+
+
+def _fractions(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}") from None
+    if len(parts) != 3 or min(parts) < 0 or abs(sum(parts) - 1) > 1e-6:
+        raise argparse.ArgumentTypeError(f"expected 3 non-negative fractions summing to 1, got {text!r}")
+    return parts  # type: ignore[return-value]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output dataset folder (created; resumed when it exists)")
+    p.add_argument("--samples", type=int, default=None,
+                   help="number of samples (default: the number of poses given with --poses)")
+    p.add_argument("--rig", default="dexycb",
+                   help="dexycb | ho3d | mvhand | random | a rig file (.json/.yaml/.toml) (default dexycb)")
+    p.add_argument("--views", type=int, default=4, help="cameras of a random rig (default 4)")
+    p.add_argument("--poses", default=None, help=".npz with 'joints' (N, 21, 3) metres, rendered through IK")
+    p.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) only")
+    p.add_argument("--workers", type=int, default=1, help="parallel rendering processes (default 1)")
+    p.add_argument("--image-size", type=_size, default=None, metavar="WxH",
+                   help="image size; the rig's intrinsics are rescaled (default: the rig's size)")
+    p.add_argument("--split-fractions", type=_fractions, default=(0.8, 0.1, 0.1), metavar="TRAIN,VAL,TEST")
+    p.add_argument("--format", choices=("jpg", "png"), default="jpg", help="image format (default jpg)")
+    p.add_argument("--backgrounds", default=None, help="folder of background images (else procedural)")
+    p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
+    p.add_argument("--occluders", type=float, default=0.5, help="probability of occluding objects")
+    p.add_argument("--no-vertices", action="store_true", help="do not store mesh vertices")
+    p.add_argument("--no-masks", action="store_true", help="do not store hand masks")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+    from ..synth.generate import SynthConfig, generate_dataset, load_poses
+
+    samples = args.samples
+    if samples is None:
+        if args.poses is None:
+            raise InputError("give --samples N (or --poses FILE to render each given pose once)")
+        samples = len(load_poses(args.poses))
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
+    if args.views < 1:
+        raise InputError(f"--views must be at least 1, got {args.views}")
+    if not 0 <= args.occluders <= 1:
+        raise InputError(f"--occluders must be a probability in [0, 1], got {args.occluders}")
+    config = SynthConfig(rig=args.rig, num_views=args.views, image_size=args.image_size, seed=args.seed,
+                         image_format=args.format, poses=args.poses, backgrounds=args.backgrounds,
+                         side=args.side, occluder_probability=args.occluders,
+                         store_vertices=not args.no_vertices, store_masks=not args.no_masks)
+    result = generate_dataset(config, args.out, samples, workers=args.workers,
+                              split_fractions=args.split_fractions, progress=not args.quiet)
+    print(f"{result['root']}: {result['generated']} sample(s) rendered, {result['skipped']} already there")
+    return 0

@@ -1,0 +1,164 @@
+"""The synthetic dataset generator: label consistency, masks vs visibility, determinism, resume, CLI."""
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from handmvnet.cli import main
+from handmvnet.data.native import list_samples, read_meta, read_sample, read_splits
+from handmvnet.errors import InputError
+from handmvnet.synth.generate import SynthConfig, generate_dataset
+
+SIZE = (80, 60)
+RANDOM = SynthConfig(rig="random", num_views=3, image_size=SIZE, seed=11, image_format="png",
+                     occluder_probability=0.7)
+PRESET = SynthConfig(rig="mvhand", image_size=SIZE, seed=4, image_format="jpg")
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    generate_dataset(RANDOM, root / "random", 4, workers=1, progress=False)
+    generate_dataset(PRESET, root / "preset", 3, workers=1, progress=False)
+    return root
+
+
+def files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def cv_project(points, K, dist, cam_from_world):
+    rvec = cv2.Rodrigues(cam_from_world[:3, :3].astype(np.float64))[0]
+    tvec = cam_from_world[:3, 3].astype(np.float64)
+    uv = cv2.projectPoints(points.astype(np.float64).reshape(-1, 1, 3), rvec, tvec, K.astype(np.float64),
+                           dist.astype(np.float64))[0]
+    return uv.reshape(-1, 2)
+
+
+@pytest.mark.parametrize("name", ["random", "preset"])
+def test_labels_reproject_through_stored_cameras(datasets, name):
+    root = datasets / name
+    ids = list_samples(root)
+    assert len(ids) == (4 if name == "random" else 3)
+    any_distortion = False
+    for sid in ids:
+        s = read_sample(root, sid)
+        for v in range(len(s["images"])):
+            uv = cv_project(s["joints_world"], s["intrinsics"][v], s["dist"][v], s["cam_from_world"][v])
+            np.testing.assert_allclose(s["joints_2d"][v], uv, atol=1e-3)
+            any_distortion |= bool(np.abs(s["dist"][v]).max() > 0)
+            assert s["images"][v].shape == (SIZE[1], SIZE[0], 3)
+    assert any_distortion  # the check covered distorted cameras
+
+
+@pytest.mark.parametrize("name", ["random", "preset"])
+def test_mask_covers_visible_joints(datasets, name):
+    root = datasets / name
+    n_vis = n_hidden = 0
+    for sid in list_samples(root):
+        s = read_sample(root, sid)
+        for v, mask in enumerate(s["masks"]):
+            assert mask.shape == (SIZE[1], SIZE[0])
+            for (u, y), vis in zip(s["joints_2d"][v], s["joints_vis"][v]):
+                if not vis:
+                    n_hidden += 1
+                    continue
+                n_vis += 1
+                i, j = int(round(y)), int(round(u))
+                assert (mask[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2] == 255).any()
+            if s["joints_vis"][v].any():
+                # the hand is where the joints are: the mask's centroid lies inside the joints' box
+                ys, xs = np.nonzero(mask)
+                uv = s["joints_2d"][v]
+                assert uv[:, 0].min() - 3 <= xs.mean() <= uv[:, 0].max() + 3
+                assert uv[:, 1].min() - 3 <= ys.mean() <= uv[:, 1].max() + 3
+    assert n_vis > 0 and n_hidden > 0  # both outcomes of the visibility rule occur
+
+
+def test_reads_back_complete(datasets):
+    root = datasets / "preset"
+    meta = read_meta(root)
+    assert meta["num_views"] == 4 and meta["synth"]["rig"] == "mvhand"
+    assert (root / "rig.json").is_file()
+    assert not (datasets / "random" / "rig.json").exists()  # random rigs are stored per sample
+    splits = read_splits(root)
+    assert sorted(sum(splits.values(), [])) == list_samples(root)
+    s = read_sample(root, 0)
+    assert s["vertices_world"].shape[1] == 3 and s["boxes"].shape == (4, 4)
+    bone = np.linalg.norm(s["joints_world"][9] - s["joints_world"][0])
+    assert 0.06 < bone < 0.12  # wrist → middle MCP, metres
+    assert set(s["joints_vis"].ravel()) <= {0.0, 1.0}
+
+
+def test_same_seed_same_dataset_any_worker_count(datasets, tmp_path):
+    generate_dataset(RANDOM, tmp_path / "again", 4, workers=2, progress=False)
+    assert files(tmp_path / "again") == files(datasets / "random")
+    other = SynthConfig(**{**RANDOM.__dict__, "seed": 12})
+    generate_dataset(other, tmp_path / "other", 1, workers=1, progress=False)
+    a = np.load(tmp_path / "other" / "samples" / "000000" / "labels.npz")["joints_world"]
+    b = np.load(datasets / "random" / "samples" / "000000" / "labels.npz")["joints_world"]
+    assert not np.allclose(a, b)
+
+
+def test_resume_after_interruption(datasets, tmp_path):
+    work = tmp_path / "resume"
+    shutil.copytree(datasets / "random", work)
+    shutil.rmtree(work / "samples" / "000001")  # never written
+    half = work / "samples" / ".tmp-000002"  # interrupted while writing
+    (work / "samples" / "000002").rename(half)
+    (half / "labels.npz").unlink()
+    (half / "view_1.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    (work / "splits.json").unlink()
+    assert list_samples(work) == ["000000", "000003"]
+    result = generate_dataset(RANDOM, work, 4, workers=1, progress=False)
+    assert result["generated"] == 2 and result["skipped"] == 2
+    assert files(work) == files(datasets / "random")
+    assert not list((work / "samples").glob(".tmp-*"))
+    again = generate_dataset(RANDOM, work, 4, workers=1, progress=False)
+    assert again["generated"] == 0
+
+
+def test_resume_with_other_settings_is_refused(datasets, tmp_path):
+    work = tmp_path / "other"
+    shutil.copytree(datasets / "preset", work)
+    changed = SynthConfig(**{**PRESET.__dict__, "seed": 5})
+    with pytest.raises(InputError, match="other synth settings"):
+        generate_dataset(changed, work, 3, workers=1, progress=False)
+
+
+def test_cli(tmp_path, capsys):
+    out = tmp_path / "cli"
+    args = ["synth", "--out", str(out), "--samples", "2", "--rig", "ho3d", "--image-size", "64x48",
+            "--quiet", "--seed", "1", "--split-fractions", "0.5,0.5,0"]
+    assert main(args) == 0
+    assert "2 sample(s) rendered" in capsys.readouterr().out
+    assert read_meta(out)["num_views"] == 5
+    assert read_splits(out)["test"] == []
+    assert main(args) == 0 and "0 sample(s) rendered, 2 already there" in capsys.readouterr().out
+    assert main(args[:-2] + ["--seed", "2"]) == 2
+    assert "other synth settings" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "x"), "--rig", "nosuch"]) == 2
+    assert main(["synth", "--out", str(tmp_path / "x"), "--poses", str(tmp_path / "missing.npz")]) == 2
+    assert "missing.npz" in capsys.readouterr().err
+
+
+def test_given_poses_are_rendered(tmp_path):
+    gen_root = tmp_path / "src"
+    generate_dataset(SynthConfig(rig="ho3d", image_size=SIZE, seed=2), gen_root, 2, progress=False)
+    joints = np.stack([read_sample(gen_root, i)["joints_world"] for i in range(2)])
+    joints = joints - joints[:, :1] + np.array([1.0, 2.0, 3.0])  # an arbitrary frame
+    np.savez(tmp_path / "poses.npz", joints=joints)
+    out = tmp_path / "given"
+    assert main(["synth", "--out", str(out), "--poses", str(tmp_path / "poses.npz"), "--rig", "ho3d",
+                 "--image-size", "80x60", "--quiet"]) == 0
+    assert list_samples(out) == ["000000", "000001"]
+    for i in range(2):
+        s = read_sample(out, i)
+        # the articulation is kept (rigidly moved in front of the cameras): same pairwise distances
+        d_given = np.linalg.norm(joints[i][:, None] - joints[i][None], axis=-1)
+        d_out = np.linalg.norm(s["joints_world"][:, None] - s["joints_world"][None], axis=-1)
+        np.testing.assert_allclose(d_out, d_given, atol=1e-5)
+        assert s["joints_vis"].sum() > 0
