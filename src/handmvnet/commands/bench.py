@@ -1,0 +1,156 @@
+"""``handmvnet bench``: forward-pass speed of a model preset, in FLOP/s against a matrix product.
+
+Reports the median time per forward pass (batch B of V-view samples), the parameters, the FLOP per
+multi-view sample (torch's FlopCounterMode: a multiply-add counts as 2 FLOP), the achieved GFLOP/s and
+its fraction of a large matrix product of the same dtype timed in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+NAME = "bench"
+HELP = "time the network's forward pass (ms, GFLOP/s, fraction of the matmul rate)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="paper", help="model preset name or YAML (default: paper)")
+    p.add_argument("--views", type=int, default=8, help="views per sample (default 8)")
+    p.add_argument("--batch", type=int, default=1, help="samples per forward pass (default 1)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument(
+        "--dtype",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="fp32, or bf16 (weights and activations in bfloat16)",
+    )
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--iters", type=int, default=10, help="timed iterations (default 10)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed warm-up iterations (default 3)")
+    p.add_argument(
+        "--matmul-size", type=int, default=2048, help="side of the reference matmul (default 2048)"
+    )
+    p.add_argument("--no-channels-last", action="store_true", help="keep NCHW memory format")
+    p.add_argument("--no-fuse", action="store_true", help="do not fold BatchNorm into the convolutions")
+    p.add_argument("--json", type=Path, help="also write the results as JSON here")
+
+
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _time(fn, iters: int, warmup: int, device) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    out = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        _sync(device)
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def matmul_gflops(size: int, dtype, device, iters: int = 8) -> float:
+    """GFLOP/s of a (size × size) @ (size × size) product (2·size³ FLOP), median of ``iters``."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=g).to(device, dtype)
+    b = torch.randn(size, size, generator=g).to(device, dtype)
+    with torch.inference_mode():
+        times = _time(lambda: a @ b, iters, 2, device)
+    return 2 * size**3 / statistics.median(times) / 1e9
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..config import to_dict
+    from ..errors import InputError
+    from ..network.config import model_config_from
+    from ..network.flops import count_flops, example_inputs
+    from ..network.model import HandMvNet
+    from ..network.optimize import prepare_for_inference
+
+    if args.views < 2 or args.batch < 1 or args.iters < 1 or args.warmup < 0 or args.threads < 1:
+        raise InputError("--views must be ≥ 2, --batch, --iters and --threads ≥ 1, --warmup ≥ 0")
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    dtype = torch.bfloat16 if args.dtype == "bf16" else torch.float32
+    cfg = model_config_from(args.preset)
+    cfg.backbone.pretrained = False  # speed does not depend on the weights; never download
+    if args.views > cfg.num_views:
+        cfg.num_views = args.views
+    torch.manual_seed(0)
+    model = HandMvNet(cfg).eval()
+    params = model.num_parameters()
+    inputs = example_inputs(model, args.views, args.batch)
+    flops = count_flops(model, inputs)
+    model = prepare_for_inference(
+        model, device=device, dtype=dtype, channels_last=not args.no_channels_last, fuse=not args.no_fuse
+    )
+    inputs = {k: (v.to(device, dtype) if k == "images" else v.to(device)) for k, v in inputs.items()}
+
+    def forward():
+        with torch.inference_mode():
+            model(**inputs)
+
+    times = _time(forward, args.iters, args.warmup, device)
+    med = statistics.median(times)
+    mm = matmul_gflops(args.matmul_size, dtype, device)
+    achieved = flops["total"] / med / 1e9
+    result = {
+        "preset": cfg.name,
+        "views": args.views,
+        "batch": args.batch,
+        "device": str(device),
+        "dtype": args.dtype,
+        "threads": args.threads,
+        "channels_last": not args.no_channels_last,
+        "fused_bn": not args.no_fuse,
+        "iters": args.iters,
+        "warmup": args.warmup,
+        "forward_ms_median": med * 1e3,
+        "forward_ms_min": min(times) * 1e3,
+        "forward_ms_mean": statistics.mean(times) * 1e3,
+        "ms_per_sample": med * 1e3 / args.batch,
+        "params": params,
+        "gflop_per_sample": flops["total"] / args.batch / 1e9,
+        "gflop_per_sample_by_module": {k: v / args.batch / 1e9 for k, v in flops.items() if k != "total"},
+        "flop_convention": "torch FlopCounterMode; a multiply-add counts as 2 FLOP",
+        "achieved_gflops": achieved,
+        "matmul_size": args.matmul_size,
+        "matmul_gflops": mm,
+        "fraction_of_matmul": achieved / mm,
+        "load_average": list(os.getloadavg()),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "model_config": to_dict(cfg),
+    }
+    print(
+        f"{cfg.name}: {args.views} views × batch {args.batch}, {args.device} {args.dtype}, "
+        f"{args.threads} threads"
+    )
+    print(
+        f"  forward {med * 1e3:.1f} ms median (min {min(times) * 1e3:.1f}), {params:,} parameters, "
+        f"{result['gflop_per_sample']:.1f} GFLOP per sample"
+    )
+    print(
+        f"  {achieved:.1f} GFLOP/s = {result['fraction_of_matmul']:.2f} of a {args.matmul_size}² "
+        f"{args.dtype} matmul ({mm:.1f} GFLOP/s); load average {result['load_average'][0]:.2f}"
+    )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
