@@ -105,6 +105,7 @@ class DexYCBMultiView(MultiViewDataset):
         self._betas: dict[str, np.ndarray] = {}
         # one entry per sample: (seq folder, frame, ordered serials, extrinsics id, mano calib)
         self.index: list[tuple[Path, int, list[str], str, str]] = []
+        self._joints_2d: list[np.ndarray] = []  # (V, 21, 2) per sample, read while indexing
         self._build_index()
 
     # ------------------------------------------------------------------------------ calibration
@@ -178,12 +179,16 @@ class DexYCBMultiView(MultiViewDataset):
         calib = str(_need(meta, "mano_calib", meta_path)[0])
         _, master = self.extrinsics(extr_id)
         # joint_2d of every (view, frame): a view without a hand has −1 everywhere.
-        has_hand = np.zeros((len(serials), num_frames), bool)
+        # The 2D labels are kept (they are small) so a sample reads one label file, the reference's.
+        j2d = np.zeros((len(serials), num_frames, 21, 2), np.float32)
         for vi, serial in enumerate(serials):
             for f in range(num_frames):
                 path = seq / serial / f"labels_{f:06d}.npz"
-                j2d = read_npz(path, required=["joint_2d"], optional=["joint_3d"])["joint_2d"]
-                has_hand[vi, f] = not np.any(j2d == -1)
+                arr = read_npz(path, required=["joint_2d"])["joint_2d"]
+                if arr.shape != (1, 21, 2):
+                    raise DatasetError(f"'joint_2d' has shape {arr.shape}, expected (1, 21, 2)", path)
+                j2d[vi, f] = arr[0]
+        has_hand = ~(j2d == -1).any((-1, -2))
         for f in range(num_frames):
             views = [s for s, ok in zip(serials, has_hand[:, f]) if ok]
             if not views:
@@ -192,6 +197,7 @@ class DexYCBMultiView(MultiViewDataset):
                 views.remove(master)
                 views.insert(0, master)
             self.index.append((seq, f, views, extr_id, calib))
+            self._joints_2d.append(np.stack([j2d[serials.index(s), f] for s in views]))
 
     def __len__(self) -> int:
         return len(self.index)
@@ -204,17 +210,17 @@ class DexYCBMultiView(MultiViewDataset):
     def load_raw(self, index: int, decode: bool = True) -> dict[str, Any]:
         seq, f, views, extr_id, calib = self.index[index]
         table, _ = self.extrinsics(extr_id)
-        labels = []
         for s in views:
-            path = seq / s / f"labels_{f:06d}.npz"
-            lab = read_npz(path, required=["joint_3d", "joint_2d", "pose_m"])
-            for key, shape in (("joint_3d", (1, 21, 3)), ("joint_2d", (1, 21, 2)), ("pose_m", (1, 51))):
-                if lab[key].shape != shape:
-                    raise DatasetError(f"'{key}' has shape {lab[key].shape}, expected {shape}", path)
             if s not in table:
                 raise DatasetError(f"no extrinsic for camera {s}",
                                    self.root / "calibration" / f"extrinsics_{extr_id}" / "extrinsics.yml")
-            labels.append(lab)
+        path = seq / views[0] / f"labels_{f:06d}.npz"
+        ref = read_npz(path, required=["joint_3d", "pose_m"])
+        for key, shape in (("joint_3d", (1, 21, 3)), ("pose_m", (1, 51))):
+            if ref[key].shape != shape:
+                raise DatasetError(f"'{key}' has shape {ref[key].shape}, expected {shape}", path)
+        if np.any(ref["joint_3d"] == -1):
+            raise DatasetError("'joint_3d' is −1 although 'joint_2d' has a hand", path)
         master_from_ref = table[views[0]]
         cam_from_ref = np.stack([invert_rigid(table[s]) @ master_from_ref for s in views])
         cam_from_ref[0] = np.eye(4)
@@ -225,17 +231,17 @@ class DexYCBMultiView(MultiViewDataset):
             "intrinsics": np.stack([self.intrinsics(s) for s in views]).astype(np.float32),
             "dist": np.zeros((v, 5), np.float32),
             "cam_from_ref": cam_from_ref.astype(np.float32),
-            "joints_2d": np.stack([lab["joint_2d"][0] for lab in labels]).astype(np.float32),
+            "joints_2d": self._joints_2d[index].copy(),
             "joints_vis": np.ones((v, 21), np.float32),
-            "joints_ref": labels[0]["joint_3d"][0].astype(np.float32),
-            "mano_pose": labels[0]["pose_m"][0, :48].astype(np.float32),
+            "joints_ref": ref["joint_3d"][0].astype(np.float32),
+            "mano_pose": ref["pose_m"][0, :48].astype(np.float32),
             "mano_pose_format": "pca45",
             "mano_betas": self.betas(calib).astype(np.float32),
             "view_names": list(views),
             "key": f"{seq.parent.name}/{seq.name}/{f:06d}",
         }
         if self.mano_dir is not None:
-            sample["vertices_ref"] = self._vertices(labels[0]["pose_m"][0], sample["mano_betas"])
+            sample["vertices_ref"] = self._vertices(ref["pose_m"][0], sample["mano_betas"])
         return sample
 
     def _vertices(self, pose_m: np.ndarray, betas: np.ndarray) -> np.ndarray:

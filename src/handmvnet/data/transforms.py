@@ -128,6 +128,26 @@ def render_heatmaps(points_hm: np.ndarray, visible: np.ndarray, hm_size: int, si
     return hm.astype(np.float32)
 
 
+#: uint8 value -> float per channel, (3, 256): plain /255 and ImageNet-normalised.
+_LUT_PLAIN = np.repeat((np.arange(256, dtype=np.float32) / 255.0)[None], 3, 0)
+_LUT_IMAGENET = ((_LUT_PLAIN - IMAGENET_MEAN[:, None]) / IMAGENET_STD[:, None]).astype(np.float32)
+
+
+def to_chw_float(crops_u8: np.ndarray, normalize: bool = True) -> np.ndarray:
+    """uint8 (V, S, S, 3) RGB → float32 (V, 3, S, S), /255 then ImageNet-normalised if ``normalize``.
+
+    A per-channel lookup table (``cv2.LUT``): one pass over the pixels instead of several float passes.
+    """
+    lut = _LUT_IMAGENET if normalize else _LUT_PLAIN
+    chw = np.ascontiguousarray(crops_u8.transpose(0, 3, 1, 2))
+    out = np.empty(chw.shape, np.float32)
+    for c in range(3):
+        table = np.ascontiguousarray(lut[c].reshape(1, 256))
+        for v in range(chw.shape[0]):
+            out[v, c] = cv2.LUT(chw[v, c], table)
+    return out
+
+
 # ------------------------------------------------------------------------------------ photometric
 def photometric(img: np.ndarray, aug: Augmentation, rng: np.random.Generator) -> np.ndarray:
     """Photometric augmentation of one uint8 (S, S, 3) RGB crop."""
@@ -255,12 +275,10 @@ class MultiViewTransform:
         heatmaps = render_heatmaps(pts_hm, vis_out, h, self.sigma_px * h / s, self.heatmap_peak,
                                    self.heatmap_mode)
 
-        imgs = np.stack(crops_u8).astype(np.float32) / 255.0
-        if self.normalize:
-            imgs = (imgs - IMAGENET_MEAN) / IMAGENET_STD
+        imgs = to_chw_float(np.stack(crops_u8), self.normalize)
         joints_ref = np.asarray(geo["joints_ref"], np.float32)
         out: dict[str, Any] = {
-            "images": torch.from_numpy(np.ascontiguousarray(imgs.transpose(0, 3, 1, 2))),
+            "images": torch.from_numpy(imgs),
             "boxes": torch.from_numpy(boxes.astype(np.float32)),
             "intrinsics": torch.from_numpy(k_all.astype(np.float32)),
             "dist": torch.from_numpy(dist.astype(np.float32)),
