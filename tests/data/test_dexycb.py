@@ -154,3 +154,30 @@ def test_missing_label_names_file(dex, tmp_path):
     with pytest.raises(DatasetError) as e:
         build_dataset("dexycb", copy, "train")
     assert str(victim) in str(e.value)
+
+
+def test_vertices_with_mano_files(dex, tmp_path):
+    """With (MANO-shaped, synthetic) model files, vertices_ref = MANO(pose_m, betas) + translation."""
+    import pickle
+
+    import torch
+
+    from handmvnet.handmodel import load_hand_model
+    from handmvnet.handmodel.synthetic import synthetic_mano_arrays
+
+    root, _ = dex
+    mano = tmp_path / "mano"
+    mano.mkdir()
+    with open(mano / "MANO_RIGHT.pkl", "wb") as f:
+        pickle.dump(synthetic_mano_arrays(), f)
+    ds = build_dataset("dexycb", root, "val", mano_dir=mano)
+    s = ds.load_raw(0, decode=False)
+    assert s["vertices_ref"].shape == (778, 3)
+    seq, frame = root / s["key"].rsplit("/", 1)[0], int(s["key"].rsplit("/", 1)[1])
+    pose_m = np.load(seq / s["view_names"][0] / f"labels_{frame:06d}.npz")["pose_m"][0]
+    model = load_hand_model("mano", mano_dir=mano)
+    p = torch.as_tensor(pose_m)[None]
+    rot = model.rotations_from_pca(p[:, 3:48], p[:, :3], flat_hand_mean=False)
+    no_trans = model(rot, betas=torch.as_tensor(s["mano_betas"])[None]).vertices[0].detach().numpy()
+    np.testing.assert_allclose(s["vertices_ref"], no_trans + pose_m[48:51], atol=1e-5)
+    assert "vertices_ref" not in build_dataset("dexycb", root, "val").load_raw(0, decode=False)

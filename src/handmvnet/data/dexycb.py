@@ -245,26 +245,18 @@ class DexYCBMultiView(MultiViewDataset):
         return sample
 
     def _vertices(self, pose_m: np.ndarray, betas: np.ndarray) -> np.ndarray:
-        """MANO(pose_m, betas) + translation, in the camera frame of ``pose_m``: (778, 3) m."""
+        """MANO(pose_m, betas) + translation (flat_hand_mean = False, 45 PCA coefficients), in the
+        camera frame ``pose_m`` is given in: (778, 3) metres."""
         import torch
 
-        from ..handmodel import load_hand_model  # lazy: optional dependency on the user's MANO files
+        from ..handmodel import load_hand_model  # lazy: only with the user's MANO files
 
         if self._hand_model is None:
             self._hand_model = load_hand_model("mano", mano_dir=self.mano_dir, side="right")
         model = self._hand_model
-        comps = getattr(model, "pca_components", None)
-        mean = getattr(model, "hands_mean", None)
-        if comps is None or mean is None:
-            raise DatasetError("the MANO model exposes no PCA basis (pca_components, hands_mean); "
-                               "cannot decode DexYCB pose_m", self.mano_dir)
-        comps = torch.as_tensor(comps, dtype=torch.float32)
-        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
-        pose = torch.as_tensor(pose_m, dtype=torch.float32)
-        hand_aa = pose[3:48] @ comps[:45] + mean  # (45,) axis-angle of 15 joints, flat_hand_mean False
-        aa = torch.cat([pose[:3], hand_aa]).reshape(16, 3)
-        from ..handmodel import axis_angle_to_matrix  # type: ignore[attr-defined]
-
-        out = model(axis_angle_to_matrix(aa)[None], translation=pose[48:51][None],
-                    betas=torch.as_tensor(betas)[None])
-        return out.vertices[0].detach().numpy().astype(np.float32)
+        pose = torch.as_tensor(np.asarray(pose_m, np.float32))[None]  # (1, 51)
+        with torch.no_grad():
+            rot = model.rotations_from_pca(pose[:, 3:48], pose[:, :3], flat_hand_mean=False)
+            beta = torch.as_tensor(betas, dtype=torch.float32)[None]
+            out = model(rot, translation=pose[:, 48:51], betas=beta)
+        return out.vertices[0].numpy().astype(np.float32)
