@@ -13,11 +13,12 @@ Per hand (all vectorised over the batch and the five fingers):
    MCP direction (Gram–Schmidt), for the input and for the rest skeleton; the global rotation maps one
    to the other. Unlike an SVD fit it has no singular cases to guard in the gradient.
 3. **Fingers, level by level** (MCP, PIP, DIP): the bone's rotation turns the rest bone direction
-   ``d`` onto the input direction ``u`` and, for the MCP and PIP levels, twists about ``u`` so that the
-   joint's rest flexion axis ``a`` lines up with the finger's bending axis (``u_l × u_{l+1}`` summed down
-   the finger, the sign chosen for the smaller twist). The twist fades smoothly into the swing-only
-   solution as the finger straightens (weight ``s² / (s² + ε²)``, ``s`` = |bending axis|), where twist
-   is not observable. The DIP level is swing-only.
+   ``d`` onto the input direction ``u`` (minimal swing from the parent's frame) and, for the MCP and
+   PIP levels, twists about ``u`` so that the next joint becomes a pure hinge: its rest flexion axis
+   ends up perpendicular to the next bone, i.e. the finger's bending plane decides the twist (the
+   smaller of the two solutions; :func:`_hinge_twist`). The twist fades smoothly into the swing-only
+   solution as the next joint straightens (weight ``s² / (s² + ε²)``, ``s`` ≈ sine of its bend), where
+   twist is not observable. The DIP level is swing-only (the tip has no further bone).
 
 Safety: non-finite input raises :class:`~handmvnet.errors.InputError`; zero-length bones keep their
 parent's orientation; collinear bones get the swing-only rotation; a palm that looks mirrored (a left
@@ -57,12 +58,18 @@ class IKResult:
     mirrored: torch.Tensor
 
 
-def palm_frame(joints: torch.Tensor) -> torch.Tensor:
-    """(B, 3, 3) palm frame (columns: forward, across towards the index, palm normal) of (B, 21, 3)."""
+def palm_frame(joints: torch.Tensor, fallback: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, 3, 3) palm frame (columns: forward, across towards the index, palm normal) of (B, 21, 3).
+
+    Where the palm is degenerate (MCPs on the wrist, or collinear with it) the axes of ``fallback``
+    (B, 3, 3) (or arbitrary perpendiculars if None) stand in.
+    """
     mcps = joints[:, [5, 9, 13, 17]]
-    forward = safe_normalize((mcps - joints[:, :1]).mean(1))
+    axis_x = torch.zeros_like(joints[:, 0])
+    axis_x[:, 0] = 1.0
+    forward = safe_normalize((mcps - joints[:, :1]).mean(1), axis_x if fallback is None else fallback[..., 0])
     across = joints[:, 5] - joints[:, 17]
-    return frame_from_vectors(forward, across)
+    return frame_from_vectors(forward, across, None if fallback is None else fallback[..., 1])
 
 
 def rest_flex_axes(model: HandModel, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,7 +139,8 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
         raise InputError(f"hand(s) {ids} look like {other} hands but the model is a {model.side} hand "
                          f"(use side='{other}', or check_side=False)")
     # Global rotation: palm frame of the input times the inverse of the rest palm frame.
-    R0 = palm_frame(X) @ palm_frame(rest0).transpose(-1, -2)  # (B, 3, 3)
+    frame0 = palm_frame(rest0)
+    R0 = palm_frame(X, fallback=frame0) @ frame0.transpose(-1, -2)  # (B, 3, 3)
     rest = rest0.clone()
     palm = list(MCPS)
     rest[:, palm] = rest0[:, :1] + ((X[:, palm] - X[:, :1]) @ R0)  # R0ᵀ (X - X0), row vectors
@@ -144,21 +152,12 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
     rot[0] = R0
     g_par = R0[:, None].expand(B, 5, 3, 3)
     for lv in range(3):
-        d_l, a_l = d[:, :, lv], a[:, :, lv]
+        d_l = d[:, :, lv]
         guess = (g_par @ d_l[..., None])[..., 0]  # rest direction carried by the parent
         u = safe_normalize(bones[:, :, lv], guess)
         g_swing = rotation_between(guess, u) @ g_par
         if lv < 2:
-            unit = [safe_normalize(bones[:, :, m], u) for m in range(lv, 3)]
-            bend = sum(torch.linalg.cross(unit[i], unit[i + 1], dim=-1) for i in range(len(unit) - 1))
-            a_s = (g_swing @ a_l[..., None])[..., 0]
-            b = bend - (bend * u).sum(-1, keepdim=True) * u
-            s2 = (b * b).sum(-1, keepdim=True)
-            sign = torch.where((b * a_s).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(dtype)
-            b_hat = sign * b / s2.clamp_min(1e-18).sqrt()
-            w = s2 / (s2 + TWIST_EPS**2)
-            c = (1 - w) * a_s + w * b_hat
-            g = frame_from_vectors(u, c) @ frame_from_vectors(d_l, a_l).transpose(-1, -2)
+            g = _hinge_twist(g_swing, u, safe_normalize(bones[:, :, lv + 1], u), a[:, :, lv + 1]) @ g_swing
         else:
             g = g_swing
         local = g_par.transpose(-1, -2) @ g  # (B, 5, 3, 3)
@@ -171,6 +170,44 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
         rest[:, chains[:, lv + 1]] = rest[:, chains[:, lv]] + lengths[:, :, lv, None] * d[:, :, lv]
     translation = X[:, 0] - rest[:, 0]
     return IKResult(rotations, translation, rest, betas, mirrored)
+
+
+def _hinge_twist(g_swing: torch.Tensor, u: torch.Tensor, u_child: torch.Tensor, a_child: torch.Tensor
+                 ) -> torch.Tensor:
+    """(..., 3, 3) the twist about ``u`` that makes the child joint a pure hinge.
+
+    After the twist, the child's rest flexion axis ``g a_child`` is perpendicular to the child bone
+    ``u_child``: the child's rotation is then a flexion about its own axis. Writing
+    ``q = g_swing a_child = κ u + q⊥``, the twist τ solves ``A cos τ + B sin τ = −C`` with
+    ``A = q⊥ · u_c``, ``B = (u × q⊥) · u_c``, ``C = κ (u · u_c)``; the root of smaller |τ| is used.
+    It fades out (weight ``R² / (R² + ε²)``, ``R = √(A² + B²)`` ≈ sine of the child's bend) where the
+    child is too straight to show its bending plane. All shapes (..., 3) / (..., 3, 3).
+    """
+    q = (g_swing @ a_child[..., None])[..., 0]
+    kappa = (q * u).sum(-1)
+    q_perp = q - kappa[..., None] * u
+    p = torch.linalg.cross(u, q_perp, dim=-1)
+    A = (q_perp * u_child).sum(-1)
+    Bc = (p * u_child).sum(-1)
+    C = kappa * (u * u_child).sum(-1)
+    R2 = A * A + Bc * Bc
+    tiny = R2 < 1e-20
+    A_s = torch.where(tiny, torch.ones_like(A), A)
+    B_s = torch.where(tiny, torch.zeros_like(Bc), Bc)
+    R = (A_s * A_s + B_s * B_s).sqrt()
+    phi = torch.atan2(B_s, A_s)
+    delta = torch.acos((-C / R).clamp(-1 + 1e-7, 1 - 1e-7))
+    tau1 = _wrap(phi + delta)
+    tau2 = _wrap(phi - delta)
+    tau = torch.where(tau1.abs() <= tau2.abs(), tau1, tau2)
+    w = R2 / (R2 + TWIST_EPS**2)
+    tau = torch.where(tiny, torch.zeros_like(tau), w * tau)
+    return axis_angle_to_matrix(u * tau[..., None])
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    """Angles wrapped into (−π, π]."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 def joints_to_mesh(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bool = True,

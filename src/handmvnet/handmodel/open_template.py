@@ -57,20 +57,20 @@ def _unit(v) -> np.ndarray:
 #: (MCP→PIP, PIP→DIP, DIP→tip), radii at MCP, PIP, DIP, tip.
 _FINGER_SPECS = {
     "index": (
-        (0.088, 0.002, -0.027), (1.0, 0.0, -0.10), (0.040, 0.024, 0.021), (0.0088, 0.0082, 0.0072, 0.0063)),
+        (0.088, 0.002, -0.027), (1.0, 0.0, -0.10), (0.040, 0.024, 0.021), (0.0096, 0.0089, 0.0079, 0.0069)),
     "middle": (
-        (0.092, 0.003, -0.0065), (1.0, 0.0, -0.01), (0.045, 0.028, 0.023), (0.0090, 0.0085, 0.0074, 0.0064)),
+        (0.092, 0.003, -0.0065), (1.0, 0.0, -0.01), (0.045, 0.028, 0.023), (0.0099, 0.0092, 0.0081, 0.0070)),
     "ring": (
-        (0.087, 0.001, 0.0135), (1.0, 0.0, 0.08), (0.042, 0.027, 0.022), (0.0084, 0.0080, 0.0070, 0.0061)),
+        (0.087, 0.001, 0.0135), (1.0, 0.0, 0.08), (0.042, 0.027, 0.022), (0.0093, 0.0087, 0.0077, 0.0067)),
     "little": (
-        (0.077, -0.002, 0.0315), (1.0, 0.0, 0.22), (0.033, 0.020, 0.020), (0.0074, 0.0069, 0.0062, 0.0055)),
+        (0.077, -0.002, 0.0315), (1.0, 0.0, 0.22), (0.033, 0.020, 0.020), (0.0083, 0.0077, 0.0069, 0.0061)),
 }  # fmt: skip
 #: Thumb: CMC (MANO21 joint 1), MCP (2), then the phalanges along a common direction.
 _THUMB_CMC = (0.021, -0.011, -0.019)
 _THUMB_MCP = (0.052, -0.019, -0.045)
 _THUMB_DIR = (0.78, -0.12, -0.62)
 _THUMB_LENGTHS = (0.032, 0.027)  # MCP→IP, IP→tip
-_THUMB_RADII = (0.0110, 0.0095, 0.0085, 0.0075)
+_THUMB_RADII = (0.0120, 0.0108, 0.0097, 0.0084)
 
 
 def rest_joints() -> np.ndarray:
@@ -139,9 +139,12 @@ def _palm(p: np.ndarray) -> np.ndarray:
 
 
 def _wrist(p: np.ndarray) -> np.ndarray:
-    """A flattened stub of forearm behind the wrist (elliptic section 52 × 36 mm), capped."""
-    q = p * np.array([1.0, 1.0 / 0.72, 1.0])
-    return 0.85 * _capsule(q, (-0.028, -0.001, 0.0), (0.010, -0.001, 0.001), 0.0245, 0.0255)
+    """A flattened stub of forearm behind the wrist (elliptic section ≈ 50 × 36 mm), cut flat with
+    rounded edges at x = −0.045."""
+    q = (p - np.array([-0.016, -0.001, 0.0])) * np.array([1.0, 1.0 / 0.66, 1.0])
+    radial = np.linalg.norm(q[:, 1:], axis=1) - (0.0205 + 0.03 * np.clip(q[:, 0], -0.03, 0.03))
+    w = np.stack([radial, np.abs(q[:, 0]) - 0.026], 1)
+    return 0.85 * (np.minimum(w.max(1), 0.0) + np.linalg.norm(np.maximum(w, 0.0), axis=1) - 0.004)
 
 
 def _primitives() -> list[tuple[int, object]]:
@@ -167,7 +170,11 @@ def _primitives() -> list[tuple[int, object]]:
     # Thenar eminence, carried by the thumb's first joint.
     t0 = np.array([0.014, -0.009, -0.008])
     t1 = j[2] - 0.004 * _unit(j[2] - t0)
-    prims.append((13, lambda p, behind=0.0: _capsule(p, t0, t1, 0.0125, 0.0095)))
+    prims.append((13, lambda p, behind=0.0: _capsule(p, t0, t1, 0.0140, 0.0110)))
+    # First web space between the thumb and the index finger.
+    w0 = j[2] + 0.004 * _unit(j[3] - j[2])
+    w1 = w0 + 0.8 * (j[5] - w0) + np.array([0.0, -0.003, 0.0])
+    prims.append((13, lambda p, behind=0.0: _capsule(p, w0, w1, 0.0065, 0.0045)))
     return prims
 
 
@@ -181,7 +188,8 @@ def implicit(p: np.ndarray) -> np.ndarray:
     """(M,) signed field of points p (M, 3): negative inside the hand, ≈ distance in metres near it."""
     prims = _primitives()
     palm = _smin(prims[0][1](p), prims[1][1](p), 0.012)
-    palm = _smin(palm, prims[-1][1](p), 0.010)  # thenar
+    palm = _smin(palm, prims[-2][1](p), 0.010)  # thenar
+    palm = _smin(palm, prims[-1][1](p), 0.012)  # thumb web
     out = palm
     for f in range(5):
         caps = prims[2 + 3 * f: 5 + 3 * f]
@@ -194,6 +202,34 @@ def implicit(p: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------------
 # Surface nets.
+
+
+def resolve_ambiguous_faces(field: np.ndarray, max_rounds: int = 20) -> np.ndarray:
+    """A copy of ``field`` where every grid face with a checkerboard sign pattern is made unambiguous.
+
+    Surface nets would put four quads on one dual edge there (a non-manifold edge). Each outside
+    corner of such a face is moved just inside, joining the two inside corners; this repeats until no
+    ambiguous face is left (it changes the surface by less than a grid step, at creases only).
+    """
+    field = field.copy()
+    for _ in range(max_rounds):
+        inside = field < 0
+        fix = np.zeros_like(inside)
+        for a1, a2 in ((0, 1), (0, 2), (1, 2)):
+            def corner(o1: int, o2: int, a1=a1, a2=a2, shape=inside.shape) -> tuple:
+                sl = [slice(None)] * 3
+                sl[a1] = slice(o1, shape[a1] - 1 + o1)
+                sl[a2] = slice(o2, shape[a2] - 1 + o2)
+                return tuple(sl)
+            c00, c10, c01, c11 = (inside[corner(*o)] for o in ((0, 0), (1, 0), (0, 1), (1, 1)))
+            amb = (c00 == c11) & (c10 == c01) & (c00 != c10)
+            if amb.any():
+                for o, c in zip(((0, 0), (1, 0), (0, 1), (1, 1)), (c00, c10, c01, c11)):
+                    fix[corner(*o)] |= amb & ~c
+        if not fix.any():
+            return field
+        field[fix] = -1e-7
+    raise RuntimeError("could not resolve ambiguous faces")
 
 
 def surface_nets(field: np.ndarray, origin: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +311,7 @@ def _generate_mesh(step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
     axes = [np.arange(lo[i], hi[i] + step, step) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
     field = implicit(grid.reshape(-1, 3)).reshape(grid.shape[:3])
-    verts, faces = surface_nets(field, lo, step)
+    verts, faces = surface_nets(resolve_ambiguous_faces(field), lo, step)
     # Relax (Laplacian with re-projection) for even triangles on the smooth surface.
     L = _neighbours(faces, len(verts))
     verts = _project(verts, 3)

@@ -130,12 +130,17 @@ def geodesic_angle(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     return matrix_to_axis_angle(rel).norm(dim=-1)
 
 
-def frame_from_vectors(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def frame_from_vectors(u: torch.Tensor, v: torch.Tensor, fallback: torch.Tensor | None = None
+                       ) -> torch.Tensor:
     """(..., 3, 3) the rotation whose columns are ``u``, ``v'``, ``u × v'``, with ``v'`` = ``v`` made
     orthonormal to unit vector ``u`` (Gram–Schmidt). ``v`` (..., 3) need not be unit; if it is parallel
-    to ``u`` an arbitrary perpendicular is used.
+    to ``u`` (or zero) ``fallback`` (made orthonormal too) or else an arbitrary perpendicular is used.
     """
     v_perp = v - (v * u).sum(-1, keepdim=True) * u
-    v_perp = safe_normalize(v_perp, any_perpendicular(u))
+    alt = any_perpendicular(u)
+    if fallback is not None:
+        f_perp = fallback - (fallback * u).sum(-1, keepdim=True) * u
+        alt = safe_normalize(f_perp, alt)
+    v_perp = safe_normalize(v_perp, alt)
     w = torch.linalg.cross(u, v_perp)
     return torch.stack([u, v_perp, w], dim=-1)
