@@ -17,7 +17,7 @@ import torch
 
 from ..errors import DatasetError, InputError
 from ..io import load_npz
-from .schema import PER_VIEW_KEYS, num_views
+from .schema import PER_VIEW_KEYS, num_views, validate_raw_sample
 
 _JPEG_EOI = b"\xff\xd9"
 _PNG_IEND = b"IEND\xaeB`\x82"
@@ -233,6 +233,7 @@ class MultiViewDataset(torch.utils.data.Dataset):
         if not 0 <= index < len(self):
             raise IndexError(index)
         sample = self.load_raw(index)
+        validate_raw_sample(sample, sample.get("key"))
         if self.views is not None:
             sample = select_views(sample, self.views)
         return sample
