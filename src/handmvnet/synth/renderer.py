@@ -1,8 +1,9 @@
 r"""An offscreen OpenGL rasteriser (moderngl, headless EGL) for pinhole and distorted OpenCV cameras.
 
-Each view is rendered into one framebuffer with three colour targets and a depth buffer:
+Each view is rendered into one framebuffer with two colour targets (RGB + object id in alpha, and a float
+camera depth) and a depth buffer, giving:
 
-* ``color`` (H, W, 3) float32 in [0, 1]: Blinn-Phong shaded, procedurally textured surfaces;
+* ``color`` (H, W, 3) uint8 RGB: Blinn-Phong shaded, procedurally textured surfaces;
 * ``ids`` (H, W) uint8: the object id of the nearest surface (0 = nothing, see :class:`MeshObject`);
 * ``depth`` (H, W) float32: the camera-frame z of the nearest surface in metres (``inf`` = nothing).
 
@@ -32,7 +33,7 @@ import numpy as np
 #: Object ids written to the ``ids`` target.
 BACKGROUND_ID, HAND_ID, OCCLUDER_ID, BACKDROP_ID = 0, 1, 2, 3
 
-MAX_LIGHTS = 4
+MAX_LIGHTS = 3
 
 #: Procedural surface patterns understood by the fragment shader.
 PATTERNS = {"mottled": 0, "checker": 1, "stripes": 2, "wood": 3, "plain": 4}
@@ -66,9 +67,8 @@ in vec3 v_obj;
 in float v_z;
 uniform vec3 u_cam_pos;
 uniform vec3 u_ambient;
-uniform int u_num_lights;
-uniform vec3 u_light_dir[4];
-uniform vec3 u_light_col[4];
+uniform vec3 u_light_dir[3];
+uniform vec3 u_light_col[3];
 uniform vec3 u_color;
 uniform vec3 u_color2;
 uniform float u_spec;
@@ -80,62 +80,57 @@ uniform float u_tex_strength;
 uniform float u_wrap;
 uniform float u_object_id;
 uniform vec3 u_seed;
+uniform sampler3D u_noise;
+uniform int u_detail;
 layout(location = 0) out vec4 f_color;
-layout(location = 1) out float f_id;
-layout(location = 2) out float f_depth;
+layout(location = 1) out float f_depth;
 
-float hash(vec3 p) {
-    p = fract(p * 0.3183099 + vec3(0.71, 0.113, 0.419));
-    p *= 17.0;
-    return fract(p.x * p.y * p.z * (p.x + p.y + p.z));
-}
 float vnoise(vec3 x) {
-    vec3 i = floor(x);
-    vec3 f = fract(x);
-    f = f * f * (3.0 - 2.0 * f);
-    return mix(mix(mix(hash(i + vec3(0, 0, 0)), hash(i + vec3(1, 0, 0)), f.x),
-                   mix(hash(i + vec3(0, 1, 0)), hash(i + vec3(1, 1, 0)), f.x), f.y),
-               mix(mix(hash(i + vec3(0, 0, 1)), hash(i + vec3(1, 0, 1)), f.x),
-                   mix(hash(i + vec3(0, 1, 1)), hash(i + vec3(1, 1, 1)), f.x), f.y), f.z);
+    // trilinear value noise from a tiling random 3D texture: far cheaper on llvmpipe than hashing
+    return texture(u_noise, x * (1.0 / 32.0)).r;
 }
-float fbm(vec3 x) {
-    float a = 0.5, s = 0.0;
-    for (int k = 0; k < 4; ++k) { s += a * vnoise(x); x = x * 2.03 + vec3(1.7, 9.2, 3.1); a *= 0.5; }
-    return s / 0.9375;
+float fbm2(vec3 x) { return (2.0 * vnoise(x) + vnoise(x * 2.03 + vec3(1.7, 9.2, 3.1))) / 3.0; }
+float fbm3(vec3 x) {
+    return (4.0 * vnoise(x) + 2.0 * vnoise(x * 2.03 + vec3(1.7, 9.2, 3.1))
+            + vnoise(x * 4.12 + vec3(5.1, 2.3, 7.7))) / 7.0;
 }
 void main() {
+    // branches below depend on uniforms only, so llvmpipe runs just the taken side
     vec3 p = v_obj * u_tex_scale + u_seed;
-    float t;
+    float t = 0.0;
     if (u_pattern == 0) {
-        t = fbm(p);
+        t = u_detail > 0 ? fbm2(p) : vnoise(p);
     } else if (u_pattern == 1) {
         vec3 c = floor(p);
         t = mod(c.x + c.y + c.z, 2.0);
     } else if (u_pattern == 2) {
-        t = step(0.5, fract(p.x + 0.3 * fbm(p * 0.5)));
+        t = step(0.5, fract(p.x + 0.3 * vnoise(p * 0.5)));
     } else if (u_pattern == 3) {
-        t = fract(length(p.xy) * 1.5 + 2.0 * fbm(p * 0.7));
-    } else {
-        t = 0.0;
+        t = fract(length(p.xy) * 1.5 + 2.0 * vnoise(p * 0.7));
     }
-    float grain = fbm(p * 6.0 + vec3(5.0));
-    vec3 albedo = mix(u_color, u_color2, t) * (1.0 + u_tex_strength * (grain - 0.5));
+    vec3 albedo = mix(u_color, u_color2, t);
+    float spec_k = u_spec;
+    if (u_detail > 0) {  // fine grain; the same noise varies the specular strength (oily / dry skin)
+        float g = vnoise(p * 6.0 + vec3(5.0));
+        albedo *= 1.0 + u_tex_strength * (g - 0.5);
+        spec_k *= 1.0 - u_spec_var + 2.0 * u_spec_var * g;
+    }
     vec3 n = normalize(v_normal);
     vec3 view = normalize(u_cam_pos - v_world);
     if (dot(n, view) < 0.0) n = -n;  // two-sided: open meshes and back faces are shaded too
-    float spec_k = u_spec * (1.0 - u_spec_var + 2.0 * u_spec_var * fbm(p * 3.0 + vec3(11.0)));
-    vec3 lit = u_ambient * albedo;
-    for (int k = 0; k < 4; ++k) {
-        if (k >= u_num_lights) break;
-        vec3 l = -normalize(u_light_dir[k]);
-        float ndl = dot(n, l);
-        float diff = max((ndl + u_wrap) / (1.0 + u_wrap), 0.0);  // wrap lighting: soft, skin-like falloff
-        vec3 h = normalize(l + view);
-        float spec = ndl > 0.0 ? pow(max(dot(n, h), 0.0), u_shininess) : 0.0;
-        lit += u_light_col[k] * (albedo * diff + spec_k * spec);
+    vec3 diffuse = u_ambient;
+    for (int k = 0; k < 3; ++k) {  // fixed count (unused lights are black): no divergent loop
+        float ndl = dot(n, -u_light_dir[k]);
+        diffuse += u_light_col[k] * max((ndl + u_wrap) / (1.0 + u_wrap), 0.0);  // wrap: soft skin falloff
     }
-    f_color = vec4(pow(clamp(lit, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
-    f_id = u_object_id / 255.0;
+    // Blinn-Phong highlight of the key light (light 0) only: the fill lights' are too faint to matter
+    vec3 lit = albedo * diffuse;
+    if (u_spec > 0.0) {
+        vec3 l0 = -u_light_dir[0];
+        float spec = pow(max(dot(n, normalize(l0 + view)), 0.0), u_shininess) * step(0.0, dot(n, l0));
+        lit += u_light_col[0] * (spec_k * spec);
+    }
+    f_color = vec4(sqrt(clamp(lit, 0.0, 1.0)), u_object_id / 255.0);  // display gamma ~2
     f_depth = v_z;
 }
 """
@@ -146,6 +141,7 @@ class Material:
     """Surface appearance: two colours mixed by a procedural ``pattern`` plus fine grain and specular.
 
     Colours are linear RGB in [0, 1]; ``tex_scale`` is pattern cycles per metre of object coordinates.
+    ``detail`` False skips the fine grain and specular variation (for large, cheap surfaces).
     """
 
     color: tuple[float, float, float] = (0.8, 0.6, 0.5)
@@ -158,11 +154,12 @@ class Material:
     specular_variation: float = 0.3
     wrap: float = 0.0
     seed: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    detail: bool = True
 
 
 @dataclass
 class Lighting:
-    """Ambient light plus up to four directional lights.
+    """Ambient light plus up to three directional lights.
 
     ``directions`` (L, 3) world-frame directions the light travels in (from the light to the scene);
     ``colors`` (L, 3) linear RGB intensities; ``ambient`` (3,).
@@ -193,7 +190,7 @@ class MeshObject:
 
 @dataclass
 class RenderOutput:
-    """One rendered view: ``color`` (H, W, 3) float32 [0, 1], ``ids`` (H, W) uint8, ``depth`` (H, W)
+    """One rendered view: ``color`` (H, W, 3) uint8 RGB, ``ids`` (H, W) uint8, ``depth`` (H, W)
     float32 camera z in metres (``inf`` where nothing was drawn)."""
 
     color: np.ndarray
@@ -287,6 +284,12 @@ class Renderer:
         kwargs = {"backend": backend} if backend else {}
         self.ctx = moderngl.create_standalone_context(**kwargs)
         self.prog = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        noise = np.random.default_rng(0).random((32, 32, 32), dtype=np.float32)  # fixed: part of the shader
+        self.noise = self.ctx.texture3d((32, 32, 32), 1, noise.tobytes(), dtype="f4")
+        self.noise.repeat_x = self.noise.repeat_y = self.noise.repeat_z = True
+        self.noise.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.noise.use(location=0)
+        self.prog["u_noise"].value = 0
         self.near, self.far = near, far
         self._fbos: dict[tuple[int, int], tuple] = {}
         self._warps: dict[bytes, DistortionWarp] = {}
@@ -300,12 +303,11 @@ class Renderer:
                     for t in textures:
                         t.release()
                 self._fbos.clear()
-            color = self.ctx.texture(size, 4, dtype="f1")
-            ids = self.ctx.texture(size, 1, dtype="f1")
-            depth = self.ctx.texture(size, 1, dtype="f4")
+            color = self.ctx.renderbuffer(size, 4, dtype="f1")  # RGB + object id in alpha
+            depth = self.ctx.renderbuffer(size, 1, dtype="f4")
             zbuf = self.ctx.depth_renderbuffer(size)
-            fbo = self.ctx.framebuffer(color_attachments=[color, ids, depth], depth_attachment=zbuf)
-            self._fbos[size] = (fbo, color, ids, depth, zbuf)
+            fbo = self.ctx.framebuffer(color_attachments=[color, depth], depth_attachment=zbuf)
+            self._fbos[size] = (fbo, color, depth, zbuf)
         return self._fbos[size][0]
 
     def _warp(self, K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> DistortionWarp:
@@ -343,12 +345,12 @@ class Renderer:
 
     # -- drawing ---------------------------------------------------------------------------------------
     def _set_lighting(self, lighting: Lighting) -> None:
-        dirs = np.zeros((MAX_LIGHTS, 3), np.float32)
+        dirs = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (MAX_LIGHTS, 1))
         cols = np.zeros((MAX_LIGHTS, 3), np.float32)
         d = np.asarray(lighting.directions, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
         c = np.asarray(lighting.colors, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         dirs[: len(d)], cols[: len(c)] = d, c
-        self.prog["u_num_lights"].value = len(d)
         self.prog["u_light_dir"].write(dirs.tobytes())
         self.prog["u_light_col"].write(cols.tobytes())
         self.prog["u_ambient"].value = tuple(float(x) for x in lighting.ambient)
@@ -366,6 +368,7 @@ class Renderer:
         p["u_wrap"].value = float(m.wrap)
         p["u_seed"].value = tuple(float(x) for x in m.seed)
         p["u_object_id"].value = float(object_id)
+        p["u_detail"].value = int(m.detail)
 
     def render_pinhole(self, uploaded: list, K: np.ndarray, cam_from_world: np.ndarray,
                        size: tuple[int, int], lighting: Lighting) -> RenderOutput:
@@ -379,6 +382,7 @@ class Renderer:
         w, h = int(size[0]), int(size[1])
         fbo = self._framebuffer((w, h))
         fbo.use()
+        self.noise.use(location=0)
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
@@ -392,11 +396,11 @@ class Renderer:
         for obj, vao, _, _ in uploaded:
             self._set_material(obj.material, obj.object_id)
             vao.render(moderngl.TRIANGLES)
-        color = np.frombuffer(fbo.read(components=3, attachment=0), np.uint8).reshape(h, w, 3)
-        ids = np.frombuffer(fbo.read(components=1, attachment=1), np.uint8).reshape(h, w)
-        depth = np.frombuffer(fbo.read(components=1, attachment=2, dtype="f4"), np.float32).reshape(h, w)
+        rgba = np.frombuffer(fbo.read(components=4, attachment=0), np.uint8).reshape(h, w, 4)
+        depth = np.frombuffer(fbo.read(components=1, attachment=1, dtype="f4"), np.float32).reshape(h, w)
+        ids = rgba[..., 3].copy()
         depth = np.where(ids > 0, depth, np.float32(np.inf))
-        return RenderOutput(color=color.astype(np.float32) / 255.0, ids=ids.copy(), depth=depth)
+        return RenderOutput(color=np.ascontiguousarray(rgba[..., :3]), ids=ids, depth=depth)
 
     def render(self, uploaded: list, K: np.ndarray, dist: np.ndarray | None, cam_from_world: np.ndarray,
                size: tuple[int, int], lighting: Lighting) -> RenderOutput:
@@ -414,5 +418,6 @@ class Renderer:
             for t in textures:
                 t.release()
         self._fbos.clear()
+        self.noise.release()
         self.prog.release()
         self.ctx.release()

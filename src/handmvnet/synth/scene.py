@@ -2,7 +2,7 @@ r"""Random scene content: lights, skin and object materials, occluders, a table,
 
 Every function takes a ``numpy.random.Generator`` and draws everything it needs from it, so a sample's
 scene is a pure function of its generator. Colours are linear RGB in [0, 1] (the shader applies the
-display gamma); images are float32 (H, W, 3) in [0, 1] until :func:`to_uint8`.
+display gamma); images are uint8 (H, W, 3) RGB.
 """
 
 from __future__ import annotations
@@ -130,6 +130,7 @@ def table_plane(rng: np.random.Generator, height: float, half_size: float = 1.5)
     m = sample_object_material(rng)
     m.tex_scale = float(rng.uniform(2, 15))
     m.specular = float(rng.uniform(0, 0.25))
+    m.detail = False  # it fills much of the image: keep its shading cheap
     return MeshObject(v, faces, m, BACKDROP_ID, normals=normals)
 
 
@@ -142,50 +143,56 @@ def _value_noise(rng: np.random.Generator, size: tuple[int, int], cells: int, ch
     return img.reshape(h, w, channels)
 
 
-def procedural_background(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
-    """A random (H, W, 3) float32 background: a colour gradient plus multi-octave noise and blurry
-    shapes (like out-of-focus clutter), sometimes stripes or a checkerboard."""
+def procedural_background(rng: np.random.Generator, size: tuple[int, int], detail: int = 4) -> np.ndarray:
+    """A random (H, W, 3) uint8 background: a colour gradient plus multi-octave noise and blurry
+    shapes (like out-of-focus clutter), sometimes stripes or a checkerboard.
+
+    Drawn at 1/``detail`` of the resolution and upsampled (it is smooth anyway; the sensor noise adds
+    the fine grain), which keeps it cheap next to the rendering.
+    """
     w, h = size
+    sw, sh = max(8, -(-w // detail)), max(8, -(-h // detail))
+    small = (sw, sh)
     c0, c1 = rng.uniform(0.0, 0.8, 3).astype(np.float32), rng.uniform(0.0, 0.8, 3).astype(np.float32)
     ang = rng.uniform(0, 2 * np.pi)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    t = (np.cos(ang) * xx / w + np.sin(ang) * yy / h)
+    yy, xx = np.mgrid[0:sh, 0:sw].astype(np.float32)
+    t = np.cos(ang) * xx / sw + np.sin(ang) * yy / sh
     t = (t - t.min()) / max(float(t.max() - t.min()), 1e-6)
     img = c0 + (c1 - c0) * t[..., None]
     amp = 0.5
     for cells in (4, 12, 40):
-        img += (rng.uniform(0.05, 0.25) * amp) * (_value_noise(rng, size, cells, 3) - 0.5)
+        img += (rng.uniform(0.05, 0.25) * amp) * (_value_noise(rng, small, cells, 3) - 0.5)
         amp *= 0.7
     style = rng.random()
     if style < 0.15:
-        period = rng.uniform(8, 60)
+        period = rng.uniform(8, 60) / detail
         ang = rng.uniform(0, np.pi)
         s = np.sin((np.cos(ang) * xx + np.sin(ang) * yy) * 2 * np.pi / period) > 0
         img = img * np.where(s, 1.0, rng.uniform(0.5, 0.9))[..., None].astype(np.float32)
     elif style < 0.25:
-        period = rng.uniform(10, 80)
+        period = rng.uniform(10, 80) / detail
         s = ((xx // period + yy // period) % 2) > 0
         img = img * np.where(s, 1.0, rng.uniform(0.4, 0.9))[..., None].astype(np.float32)
-    shapes = np.zeros((h, w, 3), np.float32)
-    alpha = np.zeros((h, w), np.float32)
+    shapes = np.zeros((sh, sw, 3), np.float32)
+    alpha = np.zeros((sh, sw), np.float32)
     for _ in range(int(rng.integers(2, 9))):
-        col = rng.uniform(0.0, 1.0, 3)
-        centre = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
-        layer = np.zeros((h, w), np.float32)
+        col = rng.uniform(0.0, 1.0, 3).astype(np.float32)
+        centre = (int(rng.uniform(0, sw)), int(rng.uniform(0, sh)))
+        layer = np.zeros((sh, sw), np.float32)
+        half = (int(rng.uniform(0.03, 0.3) * sw) + 1, int(rng.uniform(0.03, 0.3) * sh) + 1)
         if rng.random() < 0.5:
-            axes = (int(rng.uniform(0.03, 0.3) * w) + 1, int(rng.uniform(0.03, 0.3) * h) + 1)
-            cv2.ellipse(layer, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
+            cv2.ellipse(layer, centre, half, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
         else:
-            half = (int(rng.uniform(0.03, 0.3) * w) + 1, int(rng.uniform(0.03, 0.3) * h) + 1)
             cv2.rectangle(layer, (centre[0] - half[0], centre[1] - half[1]),
                           (centre[0] + half[0], centre[1] + half[1]), 1.0, -1)
-        shapes = shapes * (1 - layer[..., None]) + layer[..., None] * col.astype(np.float32)
+        shapes = shapes * (1 - layer[..., None]) + layer[..., None] * col
         alpha = np.maximum(alpha, layer)
-    k = int(rng.uniform(0.005, 0.03) * max(w, h)) * 2 + 1
+    k = int(rng.uniform(0.005, 0.03) * max(sw, sh)) * 2 + 1
     shapes = cv2.GaussianBlur(shapes, (k, k), 0)
-    alpha = cv2.GaussianBlur(alpha, (k, k), 0)[..., None] * rng.uniform(0.4, 1.0)
+    alpha = cv2.GaussianBlur(alpha, (k, k), 0)[..., None] * np.float32(rng.uniform(0.4, 1.0))
     img = img * (1 - alpha) + shapes * alpha
-    return np.clip(img, 0, 1).astype(np.float32)
+    small_u8 = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return cv2.resize(small_u8, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def list_background_images(folder: str | Path | None) -> list[Path]:
@@ -204,13 +211,13 @@ def list_background_images(folder: str | Path | None) -> list[Path]:
 
 
 def image_background(rng: np.random.Generator, size: tuple[int, int], files: list[Path]) -> np.ndarray:
-    """A random crop of a random user image, resized to ``size`` (W, H), float32 RGB; unreadable files
+    """A random crop of a random user image, resized to ``size`` (W, H), uint8 RGB; unreadable files
     fall back to a procedural background."""
     w, h = size
     img = cv2.imread(str(files[int(rng.integers(0, len(files)))]), cv2.IMREAD_COLOR)
     if img is None:
         return procedural_background(rng, size)
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     ih, iw = img.shape[:2]
     scale = rng.uniform(0.5, 1.0)
     cw = max(8, int(min(iw, ih * w / h) * scale))
@@ -224,7 +231,7 @@ def image_background(rng: np.random.Generator, size: tuple[int, int], files: lis
 
 
 def sample_background(rng: np.random.Generator, size: tuple[int, int], files: list[Path]) -> np.ndarray:
-    """A user image (when given, 70 % of the time) or a procedural background, (H, W, 3) float32."""
+    """A user image (when given, 70 % of the time) or a procedural background, (H, W, 3) uint8."""
     if files and rng.random() < 0.7:
         return image_background(rng, size, files)
     return procedural_background(rng, size)
@@ -232,13 +239,16 @@ def sample_background(rng: np.random.Generator, size: tuple[int, int], files: li
 
 # ---------------------------------------------------------------------------------------- sensor
 def apply_sensor(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
-    """Camera effects on an (H, W, 3) float32 image: exposure and white balance, optical blur (sometimes
-    motion blur), shot/read noise. Returns float32 in [0, 1]."""
-    img = image * rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3).astype(np.float32)
+    """Camera effects on an (H, W, 3) uint8 image: exposure and white balance, optical blur (sometimes
+    motion blur), sensor noise (stronger in bright pixels, like shot noise). Returns uint8.
+
+    Works in uint8 / int16 with OpenCV (saturating) arithmetic: it runs on every view.
+    """
+    gain = rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3)
+    img = cv2.multiply(image, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
     r = rng.random()
     if r < 0.35:
-        sigma = rng.uniform(0.4, 1.4)
-        img = cv2.GaussianBlur(img, (0, 0), sigma)
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.4, 1.4))
     elif r < 0.5:
         length = int(rng.integers(3, 8))
         kernel = np.zeros((length, length), np.float32)
@@ -246,16 +256,18 @@ def apply_sensor(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
         rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), float(rng.uniform(0, 180)), 1.0)
         kernel = cv2.warpAffine(kernel, rot, (length, length))
         img = cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))
-    sigma = rng.uniform(0.0, 0.03)
-    if sigma > 0.002:
-        noise = rng.standard_normal(img.shape, dtype=np.float32)
-        img = img + noise * (sigma * np.sqrt(np.clip(img, 0.02, 1.0)))
-    return np.clip(img, 0, 1)
-
-
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """float [0, 1] → uint8, rounding."""
-    return (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
+    sigma = float(rng.uniform(0.0, 8.0))  # grey levels
+    seed = int(rng.integers(0, 2**31 - 1))
+    if sigma > 0.5:
+        # OpenCV's generator, seeded from rng (so still a function of the sample), is far faster than numpy's
+        cv2.setRNGSeed(seed)
+        noise = np.empty(img.shape, np.int16)
+        cv2.randn(noise, 0.0, sigma)
+        level = cv2.add(img, (64.0, 64.0, 64.0, 0.0), dtype=cv2.CV_16S)
+        noise = cv2.multiply(noise, level, scale=1.0 / 200, dtype=cv2.CV_16S)  # shot noise: brighter, noisier
+        img = cv2.add(img, noise, dtype=cv2.CV_16S)
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    return img
 
 
 def jpeg_quality(rng: np.random.Generator) -> int:
