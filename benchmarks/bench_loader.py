@@ -106,6 +106,21 @@ def time_loader(ds: torch.utils.data.Dataset, workers: int, batch: int, passes: 
     return n / (time.perf_counter() - t0)
 
 
+def time_cpu(ds: torch.utils.data.Dataset, passes: int) -> tuple[float, float]:
+    """(samples per CPU-second, samples per wall-second) of ``ds[i]`` in this process.
+
+    CPU time is what one core spends per sample, independent of other load on the machine.
+    """
+    ds[0]
+    n = 0
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _ in range(passes):
+        for i in range(len(ds)):
+            ds[i]
+            n += 1
+    return n / (time.process_time() - c0), n / (time.perf_counter() - t0)
+
+
 def time_train_step(batch: dict) -> float | None:
     try:
         import handmvnet
@@ -151,6 +166,9 @@ def main() -> None:
         ds = build_dataset("dexycb", root, "train", transform=MultiViewTransform(size=256, heatmap_size=32,
                                                                                   augment=aug))
         print(f"index: {len(ds)} samples of {len(ds.index[0][2])} views in {time.perf_counter() - t0:.2f} s")
+        cpu_rate, wall_rate = time_cpu(ds, args.passes)
+        print(f"one core: {cpu_rate:6.1f} samples per CPU-second ({1000 / cpu_rate:.1f} ms CPU per 8-view "
+              f"sample; {wall_rate:.1f} samples/s wall under the current load)")
         results = {}
         for w in args.workers:
             rate = time_loader(ds, w, args.batch, args.passes)
