@@ -308,6 +308,13 @@ def test_small_backbones_declare_levels():
         assert out.joints.shape == (1, 21, 3)
 
 
+def test_resnet34_trunk_from_config():
+    model = handmvnet.build_model(tiny_config(**{"backbone.name": "resnet34"})).eval()
+    assert model.backbone.channels == [128] and model.backbone.reductions == [4]
+    with torch.no_grad():
+        assert model(**make_inputs(1, 2)).joints.shape == (1, 21, 3)
+
+
 def test_pretrained_offline_is_a_clear_error(monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(OfflineError, match="HF_HUB_OFFLINE"):
