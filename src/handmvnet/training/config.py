@@ -40,7 +40,7 @@ class DataConfig:
     format: str = "native"
     root: Path | None = None
     train_split: str = "train"
-    val_split: str = "val"
+    val_split: str | None = "val"
     views: list[int] | None = None
     batch_size: int = 2
     val_batch_size: int | None = None
@@ -135,6 +135,9 @@ class TrainConfig:
     """A whole training run. ``model``: a preset name, a model YAML path or an inline ModelConfig mapping."""
 
     model: str | dict[str, Any] = "cpu_small"
+    #: merged into the resolved model config, e.g. ``{backbone: {pretrained: true}}`` or via
+    #: ``--set model_overrides.fusion.layers=7``
+    model_overrides: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)

@@ -30,11 +30,21 @@ from .config import TrainConfig, config_to_dict, load_train_config, train_config
 RUN_DIR_ENV = "HANDMVNET_RUN_DIR"
 
 
-def resolve_model_config(spec: str | dict[str, Any]) -> dict[str, Any]:
-    """The full ModelConfig (plain dict) of a preset name, a model YAML path or an inline mapping."""
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def resolve_model_config(spec: str | dict[str, Any], overrides: dict[str, Any] | None = None
+                         ) -> dict[str, Any]:
+    """The full ModelConfig (plain dict) of a preset name, a model YAML path or an inline mapping,
+    with ``overrides`` merged in (and validated again)."""
     from ..network.config import model_config_from
 
-    return to_dict(model_config_from(spec))
+    cfg = to_dict(model_config_from(spec))
+    return to_dict(model_config_from(_merge(cfg, overrides))) if overrides else cfg
 
 
 def _is_child_rank() -> bool:
@@ -117,10 +127,10 @@ def prepare_run(config: str | Path | None = None, overrides: Sequence[str] = (),
         else:
             run_dir = _new_run_dir(Path(out) if out is not None else Path("runs"), cfg.name)
     try:
-        model_config = resolve_model_config(cfg.model)
+        model_config = resolve_model_config(cfg.model, cfg.model_overrides)
     except InputError as e:
         raise ConfigError(f"model: {e}") from None
-    cfg.model = model_config
+    cfg.model, cfg.model_overrides = model_config, {}
     os.environ[RUN_DIR_ENV] = str(run_dir)
     if not _is_child_rank():
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -204,4 +214,18 @@ def fit(spec: RunSpec, extra_callbacks: Sequence[Any] = (), datasets: dict[str, 
         raise ConfigError(f"split '{cfg.data.train_split}' of {cfg.data.root} has no samples")
     trainer = build_trainer(spec, has_val, extra_callbacks)
     trainer.fit(module, datamodule=dm, ckpt_path=str(spec.resume_from) if spec.resume_from else None)
+    if trainer.global_step > 0 and not trainer.interrupted:
+        save_final(trainer, spec.run_dir / "checkpoints" / "last.ckpt")
     return trainer
+
+
+def save_final(trainer: Any, path: Path) -> None:
+    """Write the final state as ``last.ckpt`` (+ ``last.pt``): a run stopped by ``max_time`` or
+    ``max_steps`` in the middle of an epoch would otherwise keep an older ``last.ckpt``."""
+    trainer.save_checkpoint(str(path))
+    if trainer.is_global_zero:
+        from ..network.checkpoint import save_checkpoint
+
+        module = trainer.lightning_module
+        save_checkpoint(path.with_suffix(".pt"), module.model,
+                        train_config=module.hparams.get("train_config"))

@@ -1,0 +1,33 @@
+# Synthetic quick start: a small CPU model trained on rendered hands on a 2-core CPU in about 15 minutes.
+#   handmvnet synth --out data/synth_quickstart --rig mvhand --image-size 320x240 --samples 2000 --workers 2
+#   handmvnet train --config configs/quickstart_synth.yaml
+#   handmvnet eval --checkpoint runs/quickstart_synth-*/checkpoints/best.ckpt --data data/synth_quickstart
+# (scripts/quickstart.sh runs all three.) The run stops after `trainer.max_time` whatever the CPU's speed.
+name: quickstart_synth
+model: cpu_small          # configs/models/cpu_small.yaml: ResNet18 to layer3, 128 px crops, 3 fusion layers
+protocol: dexycb          # AUC over 0-20 mm
+data:
+  format: native
+  root: data/synth_quickstart
+  batch_size: 8
+  val_batch_size: 16
+  num_workers: 1
+  augment: true           # photometric only, like the reference code
+  limit_val_samples: 96   # keeps each validation to a few seconds
+loss: {}                  # the paper's weights: 10 heatmap, 1 2D, 1 3D (mm), 1 G2D, 0.5 P2D
+optim: {lr: 1.0e-3, weight_decay: 0.05}   # 10x the paper's lr: a 15-minute budget, not 100 epochs
+schedule: {milestones: [900, 1300], gamma: 0.3, interval: step}
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_epochs: 1000
+  max_time: "00:00:15:00"
+  accumulate_grad_batches: 1
+  gradient_clip_val: 1.0
+  val_check_interval: 100        # optimiser steps between validations (also writes best.ckpt)
+  check_val_every_n_epoch: 1
+  log_every_n_steps: 10
+  checkpoint_every_n_steps: 100  # last.ckpt for --resume
+  seed: 0
+logging: {csv: true, tensorboard: true, progress_bar: true, picture_every_n_steps: 200, picture_views: 4}
