@@ -12,6 +12,7 @@ from handmvnet.synth.renderer import (
     Lighting,
     MeshObject,
     Renderer,
+    _undistorted_rays,
     projection_matrix,
     vertex_normals,
 )
@@ -114,6 +115,17 @@ def test_distortion_warp_covers_output():
     assert w.map_x.shape == (SIZE[1], SIZE[0])
     assert w.map_x.min() >= 0 and w.map_x.max() <= w.render_size[0] - 1
     assert w.map_y.min() >= 0 and w.map_y.max() <= w.render_size[1] - 1
+
+
+def test_interpolated_undistortion_matches_per_pixel():
+    dist = np.array([-0.2, 0.05, 0.001, -0.001, 0.0])
+    rays = _undistorted_rays(K, dist, *SIZE, grid=4)
+    rng = np.random.default_rng(0)
+    pix = np.stack([rng.integers(0, SIZE[0], 200), rng.integers(0, SIZE[1], 200)], -1).astype(np.float64)
+    ref = cv2.undistortPointsIter(pix[:, None], K, dist, None, None,
+                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
+    got = rays[pix[:, 1].astype(int), pix[:, 0].astype(int)]
+    assert np.abs((got - ref) * K[0, 0]).max() < 0.01  # pixels
 
 
 def test_vertex_normals_point_outwards():

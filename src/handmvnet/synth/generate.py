@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -153,6 +154,8 @@ class SampleGenerator:
         self.backgrounds = S.list_background_images(config.backgrounds)
         self.renderer = renderer or Renderer()
         self._torch = torch
+        #: seconds spent in :meth:`Renderer.render` (rasterising, read-back, distortion warp), for benchmarks
+        self.render_seconds = 0.0
 
     @property
     def num_views(self) -> int:
@@ -245,8 +248,10 @@ class SampleGenerator:
         try:
             for v in range(rig.num_views):
                 size = (int(rig.image_size[v, 0]), int(rig.image_size[v, 1]))
+                start = time.perf_counter()
                 out: RenderOutput = self.renderer.render(uploaded, rig.intrinsics[v], rig.dist[v],
                                                          rig.cam_from_world[v], size, lighting)
+                self.render_seconds += time.perf_counter() - start
                 bg = S.sample_background(rng, size, self.backgrounds)
                 color = np.where(out.ids[..., None] > 0, out.color, bg)
                 img = S.apply_sensor(rng, _antialias(color, out.ids))

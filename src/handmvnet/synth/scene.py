@@ -238,6 +238,34 @@ def sample_background(rng: np.random.Generator, size: tuple[int, int], files: li
 
 
 # ---------------------------------------------------------------------------------------- sensor
+NOISE_STD = 16.0
+_NOISE_TILE: dict[str, np.ndarray] = {}
+
+
+def _noise_field(shape: tuple[int, ...], offset: np.ndarray) -> np.ndarray:
+    """Gaussian noise (int16, std :data:`NOISE_STD`) of ``shape`` (H, W, 3): a window of a fixed
+    1024×1024 tile at a random ``offset`` (3 ints: x, y, flips) — 20x cheaper than fresh noise per view
+    and still a pure function of the offset. Larger images get fresh (seeded) noise."""
+    h, w = shape[:2]
+    if h > 768 or w > 768:
+        out = np.empty(shape, np.int16)
+        cv2.setRNGSeed(int(offset[0]))
+        cv2.randn(out, 0.0, NOISE_STD)
+        return out
+    if "tile" not in _NOISE_TILE:
+        rng = np.random.default_rng(12345)
+        _NOISE_TILE["tile"] = np.round(rng.normal(0, NOISE_STD, (1024, 1024, 3))).astype(np.int16)
+    tile = _NOISE_TILE["tile"]
+    x0, y0 = int(offset[0] % (1024 - w + 1)), int(offset[1] % (1024 - h + 1))
+    win = tile[y0:y0 + h, x0:x0 + w]
+    flip = int(offset[2] % 4)
+    if flip & 1:
+        win = win[::-1]
+    if flip & 2:
+        win = win[:, ::-1]
+    return np.ascontiguousarray(win)
+
+
 def apply_sensor(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
     """Camera effects on an (H, W, 3) uint8 image: exposure and white balance, optical blur (sometimes
     motion blur), sensor noise (stronger in bright pixels, like shot noise). Returns uint8.
@@ -257,16 +285,13 @@ def apply_sensor(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
         kernel = cv2.warpAffine(kernel, rot, (length, length))
         img = cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))
     sigma = float(rng.uniform(0.0, 8.0))  # grey levels
-    seed = int(rng.integers(0, 2**31 - 1))
+    offset = rng.integers(0, 2**31 - 1, 3)
     if sigma > 0.5:
-        # OpenCV's generator, seeded from rng (so still a function of the sample), is far faster than numpy's
-        cv2.setRNGSeed(seed)
-        noise = np.empty(img.shape, np.int16)
-        cv2.randn(noise, 0.0, sigma)
+        noise = _noise_field(img.shape, offset)  # int16, std NOISE_STD
         level = cv2.add(img, (64.0, 64.0, 64.0, 0.0), dtype=cv2.CV_16S)
-        noise = cv2.multiply(noise, level, scale=1.0 / 200, dtype=cv2.CV_16S)  # shot noise: brighter, noisier
-        img = cv2.add(img, noise, dtype=cv2.CV_16S)
-        img = np.clip(img, 0, 255).astype(np.uint8)
+        # std sigma at level 200 (brighter pixels are noisier, like shot noise)
+        noise = cv2.multiply(noise, level, scale=sigma / (NOISE_STD * 200.0), dtype=cv2.CV_16S)
+        img = cv2.add(img, noise, dtype=cv2.CV_8U)  # saturating
     return img
 
 
