@@ -183,3 +183,23 @@ def test_padding_and_collate():
     tp = MultiViewTransform(size=32, heatmap_size=8, pad_views=6)
     batch = torch.utils.data.default_collate([tp(raw_sample(v=3)), tp(raw_sample(v=5, seed=1))])
     assert batch["heatmaps"].shape == (2, 6, 21, 8, 8) and batch["view_mask"].sum() == 8
+
+
+def test_colour_matrix_against_stepwise_reference():
+    from handmvnet.data.transforms import colour_matrix
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 255, (50, 3))
+    b, c, s, mean = 1.2, 0.8, 1.3, 90.0
+    gray = np.array([0.299, 0.587, 0.114])
+    y = x * b
+    y = (y - b * mean) * c + b * mean
+    g = (y @ gray)[:, None]
+    y = g + (y - g) * s
+    m = colour_matrix(b, c, s, 0.0, mean)
+    np.testing.assert_allclose(x @ m[:, :3].T + m[:, 3], y, atol=1e-9)
+    # a hue rotation keeps gray pixels gray and the luma-free magnitude of colours
+    mh = colour_matrix(1.0, 1.0, 1.0, 0.25, mean)
+    grey = np.full((1, 3), 77.0)
+    np.testing.assert_allclose(grey @ mh[:, :3].T + mh[:, 3], grey, atol=1e-9)
+    assert not np.allclose(x @ mh[:, :3].T + mh[:, 3], x)

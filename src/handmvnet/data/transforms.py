@@ -149,29 +149,43 @@ def to_chw_float(crops_u8: np.ndarray, normalize: bool = True) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ photometric
+_GRAY = np.array([0.299, 0.587, 0.114])
+
+
+def colour_matrix(brightness: float, contrast: float, saturation: float, hue: float, mean_gray: float
+                  ) -> np.ndarray:
+    """(3, 4) affine colour map ``x' = M x + t`` on RGB values: brightness factor, contrast factor about
+    the (brightened) mean gray, saturation factor about each pixel's gray, hue rotation about the gray
+    axis by ``hue`` × 360°; composed in that order into one map."""
+    g = _GRAY[None, :]
+    sat = saturation * np.eye(3) + (1 - saturation) * np.ones((3, 1)) @ g
+    theta = 2 * np.pi * hue
+    axis = np.ones(3) / np.sqrt(3)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k
+    m = rot @ sat * (contrast * brightness)
+    t = rot @ sat @ np.full(3, (1 - contrast) * brightness * mean_gray)
+    return np.concatenate([m, t[:, None]], 1)
+
+
 def photometric(img: np.ndarray, aug: Augmentation, rng: np.random.Generator) -> np.ndarray:
-    """Photometric augmentation of one uint8 (S, S, 3) RGB crop."""
-    x = img.astype(np.float32)
-    if aug.brightness:
-        x *= rng.uniform(1 - aug.brightness, 1 + aug.brightness)
-    if aug.contrast:
-        mean = (x @ np.array([0.299, 0.587, 0.114], np.float32)).mean()
-        x = (x - mean) * rng.uniform(1 - aug.contrast, 1 + aug.contrast) + mean
-    if aug.saturation:
-        gray = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
-        x = (x - gray) * rng.uniform(1 - aug.saturation, 1 + aug.saturation) + gray
-    x = np.clip(x, 0, 255)
-    if aug.hue:
-        hsv = cv2.cvtColor(x.astype(np.uint8), cv2.COLOR_RGB2HSV)
-        shift = int(round(rng.uniform(-aug.hue, aug.hue) * 180))
-        hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + shift) % 180).astype(np.uint8)
-        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).astype(np.float32)
+    """Photometric augmentation of one uint8 (S, S, 3) RGB crop (a new array)."""
+    out = img
+    if aug.brightness or aug.contrast or aug.saturation or aug.hue:
+        def factor(x: float) -> float:
+            return float(rng.uniform(1 - x, 1 + x)) if x else 1.0
+
+        mean_gray = float(np.dot(cv2.mean(img)[:3], _GRAY))
+        m = colour_matrix(factor(aug.brightness), factor(aug.contrast), factor(aug.saturation),
+                          float(rng.uniform(-aug.hue, aug.hue)) if aug.hue else 0.0, mean_gray)
+        out = cv2.transform(img, m)  # saturating uint8, one pass
     if aug.blur_prob and rng.random() < aug.blur_prob:
-        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(*aug.blur_sigma))
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(*aug.blur_sigma))
     if aug.sharpness_prob and rng.random() < aug.sharpness_prob:
         amount = rng.uniform(0.0, 1.0)
-        x = x + amount * (x - cv2.GaussianBlur(x, (0, 0), 1.0))
-    out = np.clip(x + 0.5, 0, 255).astype(np.uint8)
+        out = cv2.addWeighted(out, 1 + amount, cv2.GaussianBlur(out, (0, 0), 1.0), -amount, 0)
+    if out is img:
+        out = img.copy()
     if aug.posterize_prob and rng.random() < aug.posterize_prob:
         bits = int(rng.integers(4, 8))
         out &= np.uint8((0xFF << (8 - bits)) & 0xFF)
