@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 TINY = [
@@ -11,10 +13,12 @@ TINY = [
 ]
 
 
-def make_synth(root: Path, samples: int = 16, views: int = 3, seed: int = 0) -> Path:
-    """A small native dataset rendered by the synthetic generator (random rig, 128×96 images)."""
-    from handmvnet.synth.generate import SynthConfig, generate_dataset
-
-    generate_dataset(SynthConfig(rig="random", num_views=views, image_size=(128, 96), seed=seed), root,
-                     samples, split_fractions=(0.5, 0.25, 0.25), progress=False)
+def make_synth(root: Path, samples: int = 16, views: int = 3, seed: int = 0, rig: str = "random",
+               size: str = "128x96", fractions: str = "0.5,0.25,0.25") -> Path:
+    """A small native dataset rendered by ``handmvnet synth`` (a separate process: the renderer's EGL
+    context must not share a process with later imports, see the report)."""
+    cmd = [sys.executable, "-m", "handmvnet", "synth", "--out", str(root), "--rig", rig,
+           "--views", str(views), "--image-size", size, "--samples", str(samples), "--seed", str(seed),
+           "--split-fractions", fractions, "--quiet"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     return root
