@@ -256,3 +256,30 @@ def test_bad_arguments(rng):
         rig.triangulate(torch.zeros(3, 5, 2), torch.ones(3, 4))
     with pytest.raises(ValueError, match="method"):
         rig.triangulate(torch.zeros(3, 5, 2), method="magic")
+
+
+def test_chunked_processing_equals_one_pass(rng, monkeypatch):
+    import handmvnet.geometry.triangulation as tri
+
+    rig = random_rig(rng, 3)
+    K, dist, c = rig.intrinsics(), rig.distortion(), rig.cam_from_world()
+    proj = rig.projection_matrices()
+    pts = torch.from_numpy(hand_points(rng, 7, 5))  # (5, 7, 3)
+    uv = rig.project(pts).movedim(0, 1).clone()  # (5, 3, 7, 2)
+    uv = uv + torch.from_numpy(rng.normal(0, 1.0, uv.shape))
+    uv[1, 2, 3] = float("nan")
+    uv[4, 0] += 70.0
+    w = torch.from_numpy(rng.uniform(0.2, 1.0, uv.shape[:-1]))
+    one = (triangulate(uv, proj, w), triangulate_ransac(uv, proj, w, 8.0),
+           triangulate_cameras(uv, K, dist, c, w, method="ransac", refine=True))
+    monkeypatch.setattr(tri, "CHUNK_ELEMENTS", 4)  # chunks of one point per view, many chunks
+    assert tri._chunkable(uv, True)
+    uv.requires_grad_()
+    chunked = (triangulate(uv, proj, w), triangulate_ransac(uv, proj, w, 8.0),
+               triangulate_cameras(uv, K, dist, c, w, method="ransac", refine=True))
+    assert torch.allclose(chunked[0], one[0], atol=1e-12)
+    assert torch.allclose(chunked[1][0], one[1][0], atol=1e-12) and torch.equal(chunked[1][1], one[1][1])
+    assert torch.allclose(chunked[2], one[2], atol=1e-10)
+    assert chunked[1][1].shape == (5, 3, 7) and chunked[1][1].dtype == torch.bool
+    chunked[0].sum().backward()
+    assert torch.isfinite(uv.grad).all() and (uv.grad[1, 2, 3] == 0).all() and uv.grad.abs().sum() > 0

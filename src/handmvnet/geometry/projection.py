@@ -104,27 +104,45 @@ def project_points(points_cam: Tensor, K: Tensor, dist: Tensor | None = None) ->
     return _apply_K(K, distort(norm, dist))
 
 
-def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations: int = 8) -> Tensor:
+def _newton_step(x: Tensor, y: Tensor, xd: Tensor, yd: Tensor, coeffs: tuple[Tensor, ...]
+                 ) -> tuple[Tensor, Tensor]:
+    """One Newton step for distort(x, y) = (xd, yd); x, y, xd, yd (..., N), coeffs five (..., 1)."""
+    k1, k2, p1, p2, k3 = coeffs
+    x2, y2, xy = x * x, y * y, x * y
+    r2 = x2 + y2
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dr = 2 * (k1 + r2 * (2 * k2 + 3 * k3 * r2))  # 2 d(radial)/d(r²)
+    fx = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x2) - xd
+    fy = y * radial + p1 * (r2 + 2 * y2) + 2 * p2 * xy - yd
+    # The Jacobian [[a, b], [b, d]] of the distortion is symmetric.
+    a = radial + x2 * dr + 2 * p1 * y + 6 * p2 * x
+    b = xy * dr + 2 * p1 * x + 2 * p2 * y
+    d = radial + y2 * dr + 6 * p1 * y + 2 * p2 * x
+    det = a * d - b * b
+    det = torch.where(det.abs() < 1e-12, torch.full_like(det, 1e-12), det)
+    return x - (d * fx - b * fy) / det, y - (a * fy - b * fx) / det
+
+
+def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations: int = 6) -> Tensor:
     """Invert :func:`distort`: distorted normalized points (..., N, 2) → undistorted ones (..., N, 2).
 
-    Newton's method started at the distorted point (``iterations`` steps, unrolled, so differentiable).
-    For realistic distortion it converges to machine precision in 4–6 steps; a point outside the
-    region where the model is invertible (far outside the calibrated field of view) gives the result
-    of the last step, like ``cv2.undistortPoints``.
+    Newton's method from the distorted point: ``iterations - 1`` steps without autograd, then one
+    differentiable step, whose gradient at the converged point is the exact implicit-function gradient
+    (w.r.t. the points and ``dist``). Realistic distortion converges to machine precision in 4–5 steps;
+    a point outside the region where the model is invertible (far outside the calibrated field of view)
+    gives the last step's value, like ``cv2.undistortPoints``.
     """
     if dist is None:
         return points_norm_d
-    p = points_norm_d
-    for _ in range(iterations):
-        res = distort(p, dist) - points_norm_d  # (..., N, 2)
-        jac = distort_jacobian(p, dist)  # (..., N, 2, 2)
-        a, b, c, d = jac[..., 0, 0], jac[..., 0, 1], jac[..., 1, 0], jac[..., 1, 1]
-        det = a * d - b * c
-        det = torch.where(det.abs() < 1e-12, torch.full_like(det, 1e-12), det)
-        step_x = (d * res[..., 0] - b * res[..., 1]) / det
-        step_y = (a * res[..., 1] - c * res[..., 0]) / det
-        p = p - torch.stack([step_x, step_y], -1)
-    return p
+    xd, yd = points_norm_d[..., 0], points_norm_d[..., 1]
+    coeffs = tuple(c[..., None] for c in dist.unbind(-1))  # each (..., 1)
+    with torch.no_grad():
+        cd = tuple(c.detach() for c in coeffs)
+        x, y = xd.detach(), yd.detach()
+        for _ in range(max(iterations - 1, 0)):
+            x, y = _newton_step(x, y, xd.detach(), yd.detach(), cd)
+    x, y = _newton_step(x, y, xd, yd, coeffs)
+    return torch.stack([x, y], -1)
 
 
 def undistort_points(points_img: Tensor, K: Tensor, dist: Tensor | None, output: str = "pixels",

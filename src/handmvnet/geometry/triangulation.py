@@ -12,7 +12,8 @@ point had. Gradients of NaN outputs are zero, so a masked loss stays finite.
 Linear DLT (:func:`triangulate`): for each valid view the rows ``w (x P₃ − P₁)`` and ``w (y P₃ − P₂)``
 (P = the 3×4 projection matrix, P_k its rows, w the weight) are stacked into A and the homogeneous point
 is the unit vector minimising ‖A X‖, i.e. the eigenvector of the smallest eigenvalue of the 4×4 normal
-matrix AᵀA (one batched ``torch.linalg.eigh``; float64 inside, whatever the input dtype). With unit
+matrix AᵀA (one batched ``torch.linalg.eigh``, fast for 4×4 matrices; float64 inside, whatever the
+input dtype). With unit
 weights this is exactly ``cv2.triangulatePoints``' solution. It works on *undistorted* pixels;
 :func:`triangulate_cameras` undistorts first.
 """
@@ -59,30 +60,84 @@ def triangulate(points_2d: Tensor, proj: Tensor, weights: Tensor | None = None) 
         (..., N, 3) world points; NaN for points seen in fewer than two views. Same dtype as
         ``points_2d``; differentiable w.r.t. points, weights and projection matrices.
     """
-    out_dtype = points_2d.dtype
     pts = points_2d.double()
     w = _weights(pts, None if weights is None else weights.double())
+    proj = proj.double()
+    if _chunkable(pts, proj.dim() == 3):
+        x, _ = _flat_chunks(pts, w, lambda p, q: (_dlt(p, proj, q), None))
+    else:
+        x = _dlt(pts, proj, w)
+    return x.to(points_2d.dtype)
+
+
+#: Points × views per chunk when a large batch seen by shared cameras is processed piecewise: small
+#: temporaries stay in the CPU cache, several times faster than whole-array passes over millions.
+CHUNK_ELEMENTS = 1 << 15
+
+
+def _chunkable(pts: Tensor, shared: bool) -> bool:
+    """Whether points (..., V, N, 2) with shared (un-batched) cameras are worth processing in chunks."""
+    return shared and pts[..., 0].numel() > 2 * CHUNK_ELEMENTS
+
+
+def _flat_chunks(pts: Tensor, w: Tensor, fn) -> tuple[Tensor, Tensor | None]:
+    """Apply ``fn(points (V, m, 2), weights (V, m)) -> (x (m, 3), per_view (V, m) | None)`` chunk-wise.
+
+    ``pts`` (..., V, N, 2), ``w`` (..., V, N) with shared cameras; returns x (..., N, 3) and per_view
+    (..., V, N) (or None) in the original layout.
+    """
+    v, n, batch = pts.shape[-3], pts.shape[-2], pts.shape[:-3]
+    w = w.expand(pts.shape[:-1])
+    flat_pts = pts.movedim(-3, 0).reshape(v, -1, 2)  # (V, M, 2)
+    flat_w = w.movedim(-2, 0).reshape(v, -1)  # (V, M)
+    step = max(1, CHUNK_ELEMENTS // v)
+    outs = [fn(flat_pts[:, i:i + step], flat_w[:, i:i + step]) for i in range(0, flat_pts.shape[1], step)]
+    x = torch.cat([o[0] for o in outs], 0).reshape(*batch, n, 3)
+    if outs[0][1] is None:
+        return x, None
+    per_view = torch.cat([o[1] for o in outs], 1).reshape(v, *batch, n).movedim(0, -2)
+    return x, per_view
+
+
+def _dlt(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
+    """:func:`triangulate` on float64 points (..., V, N, 2), proj (..., V, 3, 4), effective weights."""
     enough = (w > 0).sum(-2) >= 2  # (..., N)
     pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
-    p = proj.double()[..., None, :, :]  # (..., V, 1, 3, 4)
-    rx = pts[..., 0:1] * p[..., 2, :] - p[..., 0, :]  # (..., V, N, 4)
-    ry = pts[..., 1:2] * p[..., 2, :] - p[..., 1, :]
-    rows = torch.stack([rx, ry], -2) * w[..., None, None]  # (..., V, N, 2, 4)
-    rows = rows.movedim(-4, -3)  # (..., N, V, 2, 4)
-    rows = rows.reshape(*rows.shape[:-3], -1, 4)  # (..., N, 2V, 4)
-    normal = rows.transpose(-1, -2) @ rows  # (..., N, 4, 4)
-    # Scaling by the trace changes no eigenvector but keeps the eigen solver well conditioned.
+    normal = _normal_matrices(pts, proj, w)  # (..., N, 4, 4)
+    # Scaling by the trace changes no eigenvector but makes the matrices comparable (trace 1).
     trace = normal.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
     normal = normal / trace.clamp_min(torch.finfo(normal.dtype).tiny)
     # Points without two views get a harmless matrix with distinct eigenvalues: eigh's backward
-    # divides by eigenvalue gaps, and a degenerate matrix would turn masked gradients into NaN.
-    spare = torch.diag(normal.new_tensor([1.0, 2.0, 3.0, 4.0]))
+    # divides by eigenvalue gaps, and a degenerate matrix would turn the masked gradients into NaN.
+    spare = torch.diag(normal.new_tensor([0.4, 0.3, 0.2, 0.1]))
     normal = torch.where(enough[..., None, None], normal, spare)
     _, vecs = torch.linalg.eigh(normal)
     x_h = vecs[..., 0]  # (..., N, 4) eigenvector of the smallest eigenvalue
     x = x_h[..., :3] / x_h[..., 3:]
-    x = torch.where(enough[..., None], x, torch.full_like(x, float("nan")))
-    return x.to(out_dtype)
+    return torch.where(enough[..., None], x, torch.full_like(x, float("nan")))
+
+
+def _normal_matrices(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
+    """The DLT normal matrices Σ_v AᵀA (..., N, 4, 4) without forming the rows A.
+
+    With rows r_x = w (x P₃ − P₁), r_y = w (y P₃ − P₂):  r_x r_xᵀ + r_y r_yᵀ =
+    w² [(x² + y²) P₃P₃ᵀ − x (P₃P₁ᵀ + P₁P₃ᵀ) − y (P₃P₂ᵀ + P₂P₃ᵀ) + P₁P₁ᵀ + P₂P₂ᵀ], so the sum over views
+    is one matrix product of per-point coefficients (..., N, 4V) with per-view bases (..., 4V, 16).
+    """
+    x, y = pts.unbind(-1)  # (..., V, N)
+    w2 = w * w
+    coef = torch.stack([w2 * (x * x + y * y), -w2 * x, -w2 * y, w2], -1)  # (..., V, N, 4)
+    p1, p2, p3 = proj[..., 0, :], proj[..., 1, :], proj[..., 2, :]  # (..., V, 4)
+
+    def outer(a: Tensor, b: Tensor) -> Tensor:
+        return a[..., :, None] * b[..., None, :]
+
+    b31, b32 = outer(p3, p1), outer(p3, p2)
+    basis = torch.stack([outer(p3, p3), b31 + b31.transpose(-1, -2), b32 + b32.transpose(-1, -2),
+                         outer(p1, p1) + outer(p2, p2)], -3)  # (..., V, 4, 4, 4)
+    basis = basis.flatten(-2).flatten(-3, -2)  # (..., 4V, 16)
+    coef = coef.movedim(-3, -2).flatten(-2)  # (..., N, 4V)
+    return (coef @ basis).unflatten(-1, (4, 4))  # (..., N, 4, 4)
 
 
 def _project_homogeneous(proj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -110,23 +165,31 @@ def triangulate_ransac(points_2d: Tensor, proj: Tensor, weights: Tensor | None =
     Returns:
         points (..., N, 3) (NaN where fewer than two valid views) and inliers (..., V, N) bool.
     """
-    out_dtype = points_2d.dtype
     pts = points_2d.double()
     proj = proj.double()
     w = _weights(pts, None if weights is None else weights.double())
+    if _chunkable(pts, proj.dim() == 3):
+        x, inliers = _flat_chunks(pts, w, lambda p, q: _ransac(p, proj, q, threshold))
+    else:
+        x, inliers = _ransac(pts, proj, w, threshold)
+    return x.to(points_2d.dtype), inliers.bool()
+
+
+def _ransac(pts: Tensor, proj: Tensor, w: Tensor, threshold: float) -> tuple[Tensor, Tensor]:
+    """:func:`triangulate_ransac` on float64 points, projections and effective weights."""
     num_views = pts.shape[-3]
     batch = torch.broadcast_shapes(pts.shape[:-3], proj.shape[:-3])
     pts = pts.expand(*batch, *pts.shape[-3:])
     proj = proj.expand(*batch, *proj.shape[-3:])
     w = w.expand(*batch, *w.shape[-2:])
     if num_views < 2:
-        return triangulate(points_2d, proj, weights), w > 0
+        return _dlt(pts, proj, w), w > 0
     pairs = torch.tensor(list(itertools.combinations(range(num_views), 2)), device=pts.device)  # (P, 2)
     nd = len(batch)
     pair_pts = pts[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N, 2)
     pair_proj = proj[(slice(None),) * nd + (pairs,)]  # (..., P, 2, 3, 4)
     pair_w = w[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N)
-    hyp = triangulate(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
+    hyp = _dlt(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
     pix, depth = _project_homogeneous(proj[..., None, :, :, :], hyp[..., :, None, :, :])  # (..., P, V, N, ·)
     err = (pix - pts[..., None, :, :, :]).norm(dim=-1)  # (..., P, V, N)
     valid = w[..., None, :, :] > 0
@@ -138,8 +201,7 @@ def triangulate_ransac(points_2d: Tensor, proj: Tensor, weights: Tensor | None =
     best = score.argmin(-2)  # (..., N)
     idx = best[..., None, None, :].expand(*best.shape[:-1], 1, num_views, best.shape[-1])
     best_inliers = inlier.gather(-3, idx).squeeze(-3)  # (..., V, N)
-    final = triangulate(pts, proj, w * best_inliers)
-    return final.to(out_dtype), best_inliers
+    return _dlt(pts, proj, w * best_inliers), best_inliers
 
 
 def reprojection_error(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tensor | None,
@@ -232,21 +294,35 @@ def triangulate_cameras(points_2d: Tensor, K: Tensor, dist: Tensor | None, cam_f
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    out_dtype = points_2d.dtype
     pts = points_2d.double()
     K64, c64 = K.double(), cam_from_world.double()
     d64 = None if dist is None else dist.double()
     w = _weights(pts, None if weights is None else weights.double())
+    shared = K64.dim() == 3 and c64.dim() == 3 and (d64 is None or d64.dim() == 2)
+
+    def solve(p: Tensor, q: Tensor) -> tuple[Tensor, None]:
+        return _cameras(p, K64, d64, c64, q, method, refine, threshold, refine_iterations), None
+
+    if _chunkable(pts, shared):
+        x, _ = _flat_chunks(pts, w, solve)
+    else:
+        x, _ = solve(pts, w)
+    return x.to(points_2d.dtype)
+
+
+def _cameras(pts: Tensor, K: Tensor, dist: Tensor | None, cam_from_world: Tensor, w: Tensor, method: str,
+             refine: bool, threshold: float, refine_iterations: int) -> Tensor:
+    """:func:`triangulate_cameras` on float64 inputs and effective weights."""
     # Missing points get a finite stand-in (their weight is 0): NaN through the undistortion would
     # make the gradients of every input NaN.
     pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
-    und = undistort_points(pts, K64, d64)
-    proj = projection_matrices(K64, c64)
+    und = undistort_points(pts, K, dist)
+    proj = projection_matrices(K, cam_from_world)
     if method == "dlt":
-        x = triangulate(und, proj, w)
+        x = _dlt(und, proj, w)
     else:
-        x, inliers = triangulate_ransac(und, proj, w, threshold)
+        x, inliers = _ransac(und, proj, w, threshold)
         w = w * inliers
     if refine:
-        x = refine_points(x, pts, K64, d64, c64, w, refine_iterations)
-    return x.to(out_dtype)
+        x = refine_points(x, pts, K, dist, cam_from_world, w, refine_iterations)
+    return x
