@@ -181,3 +181,24 @@ def test_vertices_with_mano_files(dex, tmp_path):
     no_trans = model(rot, betas=torch.as_tensor(s["mano_betas"])[None]).vertices[0].detach().numpy()
     np.testing.assert_allclose(s["vertices_ref"], no_trans + pose_m[48:51], atol=1e-5)
     assert "vertices_ref" not in build_dataset("dexycb", root, "val").load_raw(0, decode=False)
+
+
+def test_index_cache(dex, tmp_path):
+    root, _ = dex
+    cache = tmp_path / "cache"
+    a = build_dataset("dexycb", root, "train", cache_dir=cache)
+    files = sorted(cache.glob("dexycb-*.npy"))
+    assert len(files) == 6  # 3 right-hand train sequences x 2 subjects
+    b = build_dataset("dexycb", root, "train", cache_dir=cache)
+    assert [x[:3] for x in a.index] == [x[:3] for x in b.index]
+    np.testing.assert_array_equal(a.load_raw(3, decode=False)["joints_2d"],
+                                  b.load_raw(3, decode=False)["joints_2d"])
+    fresh = build_dataset("dexycb", root, "train").load_raw(3, decode=False)
+    np.testing.assert_array_equal(b.load_raw(3, decode=False)["joints_2d"], fresh["joints_2d"])
+    # the cache is really what a second build reads
+    for f in files:
+        arr = np.load(f)
+        np.save(f, np.where(arr == -1, arr, arr + 1.0))
+    c = build_dataset("dexycb", root, "train", cache_dir=cache)
+    np.testing.assert_allclose(c.load_raw(3, decode=False)["joints_2d"],
+                               a.load_raw(3, decode=False)["joints_2d"] + 1.0)

@@ -25,14 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--show", type=int, default=0, metavar="N", help="draw N samples into --out")
     c.add_argument("--out", default=None, help="PNG written by --show")
     c.add_argument("--mano-dir", default=None, help="dexycb: MANO model folder (for vertices)")
+    c.add_argument("--cache-dir", default=None, help="dexycb: keep the label index here between runs")
     c.add_argument("--cam-order-convention", default="toolkit", choices=("toolkit", "poem"),
                    help="ho3d: how cam_orders.txt maps cameras to trans files")
     c.add_argument("--seed", type=int, default=0, help="mvhand: split seed")
 
 
 def _adapter_kwargs(args: argparse.Namespace) -> dict:
-    if args.format == "dexycb" and args.mano_dir:
-        return {"mano_dir": args.mano_dir}
+    if args.format == "dexycb":
+        return {k: v for k, v in (("mano_dir", args.mano_dir), ("cache_dir", args.cache_dir)) if v}
     if args.format == "ho3d":
         return {"cam_order_convention": args.cam_order_convention}
     if args.format == "mvhand":

@@ -24,10 +24,16 @@ camera frame to the master frame (``p_master = R p_cam + t``), so
 MANO: ``mano_pose`` is the reference view's ``pose_m[:48]`` (3 global axis-angle + 45 PCA
 coefficients, flat_hand_mean = False: ``mano_pose_format = "pca45"``), ``mano_betas`` from mano.yml.
 Vertices are computed only when ``mano_dir`` is given (the user's MANO files), lazily.
+
+Indexing reads every label's ``joint_2d`` once (to drop views without a hand); with ``cache_dir``
+those arrays are kept per sequence (one .npy each) and reused while the sequence's camera folders are
+unchanged, so a later start skips the ~580k label reads of the full release.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -91,7 +97,8 @@ class DexYCBMultiView(MultiViewDataset):
     format_name = "dexycb"
 
     def __init__(self, root: str | Path, split: str = "train", mano_dir: str | Path | None = None,
-                 views: Sequence[int | str] | None = None, transform: Any = None):
+                 views: Sequence[int | str] | None = None, transform: Any = None,
+                 cache_dir: str | Path | None = None):
         super().__init__(views, transform)
         if split not in SPLITS:
             raise DatasetError(f"unknown split '{split}' (expected one of {', '.join(SPLITS)})")
@@ -99,6 +106,7 @@ class DexYCBMultiView(MultiViewDataset):
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", self.root)
         self.mano_dir = None if mano_dir is None else Path(mano_dir)
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self._hand_model: Any = None
         self._intr: dict[str, np.ndarray] = {}
         self._extr: dict[str, tuple[dict[str, np.ndarray], str]] = {}
@@ -180,14 +188,7 @@ class DexYCBMultiView(MultiViewDataset):
         _, master = self.extrinsics(extr_id)
         # joint_2d of every (view, frame): a view without a hand has −1 everywhere.
         # The 2D labels are kept (they are small) so a sample reads one label file, the reference's.
-        j2d = np.zeros((len(serials), num_frames, 21, 2), np.float32)
-        for vi, serial in enumerate(serials):
-            for f in range(num_frames):
-                path = seq / serial / f"labels_{f:06d}.npz"
-                arr = read_npz(path, required=["joint_2d"])["joint_2d"]
-                if arr.shape != (1, 21, 2):
-                    raise DatasetError(f"'joint_2d' has shape {arr.shape}, expected (1, 21, 2)", path)
-                j2d[vi, f] = arr[0]
+        j2d = self._sequence_joints_2d(seq, serials, num_frames)
         has_hand = ~(j2d == -1).any((-1, -2))
         for f in range(num_frames):
             views = [s for s, ok in zip(serials, has_hand[:, f]) if ok]
@@ -198,6 +199,40 @@ class DexYCBMultiView(MultiViewDataset):
                 views.insert(0, master)
             self.index.append((seq, f, views, extr_id, calib))
             self._joints_2d.append(np.stack([j2d[serials.index(s), f] for s in views]))
+
+    def _sequence_joints_2d(self, seq: Path, serials: list[str], num_frames: int) -> np.ndarray:
+        """(V, F, 21, 2) ``joint_2d`` of every camera and frame of ``seq``, from the index cache when
+        ``cache_dir`` is set and the sequence's folders are unchanged (same modification times)."""
+        cache = None
+        if self.cache_dir is not None:
+            stamp = [str(seq.resolve()), num_frames, *serials,
+                     *[(seq / s).stat().st_mtime_ns if (seq / s).is_dir() else -1 for s in serials]]
+            digest = hashlib.sha1(repr(stamp).encode()).hexdigest()
+            cache = self.cache_dir / f"dexycb-{digest}.npy"
+            if cache.is_file():
+                try:
+                    arr = np.load(cache, allow_pickle=False)
+                    if arr.shape == (len(serials), num_frames, 21, 2):
+                        return arr
+                except (OSError, ValueError):
+                    pass  # a damaged cache entry is rebuilt
+        j2d = np.zeros((len(serials), num_frames, 21, 2), np.float32)
+        for vi, serial in enumerate(serials):
+            for f in range(num_frames):
+                path = seq / serial / f"labels_{f:06d}.npz"
+                arr = read_npz(path, required=["joint_2d"])["joint_2d"]
+                if arr.shape != (1, 21, 2):
+                    raise DatasetError(f"'joint_2d' has shape {arr.shape}, expected (1, 21, 2)", path)
+                j2d[vi, f] = arr[0]
+        if cache is not None:
+            try:
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                tmp = cache.with_suffix(f".tmp{os.getpid()}.npy")
+                np.save(tmp, j2d)
+                os.replace(tmp, cache)
+            except OSError:
+                pass  # caching is an optimisation only
+        return j2d
 
     def __len__(self) -> int:
         return len(self.index)
