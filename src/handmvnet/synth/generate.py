@@ -203,7 +203,8 @@ class SampleGenerator:
 
     def _place(self, rng: np.random.Generator, rig: SynthRig, verts: np.ndarray, joints: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
-        """Translate the hand near :data:`TARGET` so that most cameras see all joints."""
+        """Translate the hand near :data:`TARGET` (up to 4 cm off) so that at least 75 % of the cameras
+        see all joints at least 5 % of the image size inside the border (the best of 6 tries)."""
         need = int(np.ceil(0.75 * rig.num_views))
         best, best_count = None, -1
         for attempt in range(6):
@@ -211,8 +212,9 @@ class SampleGenerator:
             t = TARGET + jitter
             uv, z = project(rig, joints + t)
             w, h = rig.image_size[:, 0:1], rig.image_size[:, 1:2]
-            inside = ((z > 0.05) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0)
-                      & (uv[..., 1] <= h - 1))
+            mx, my = 0.05 * w, 0.05 * h  # keep joints off the border
+            inside = ((z > 0.05) & (uv[..., 0] >= mx) & (uv[..., 0] <= w - 1 - mx) & (uv[..., 1] >= my)
+                      & (uv[..., 1] <= h - 1 - my))
             count = int(inside.all(1).sum())
             if count > best_count:
                 best, best_count = t, count

@@ -5,12 +5,13 @@ The synthetic world frame has z up (a table top is the plane z = 0) and the hand
 
 Presets (positions are plausible, not the datasets' calibrations):
 
-* ``dexycb`` — 8 cameras around and above a table, 640×480, f ≈ 615 px, 0.6–0.9 m from the hand;
+* ``dexycb`` — 8 cameras around and above a table, 640×480, f ≈ 615 px, 0.6–0.8 m from the hand;
 * ``ho3d`` — 5 cameras in front of the person (±70° azimuth), 640×480, f ≈ 615 px, 0.45–0.75 m;
 * ``mvhand`` — 4 cameras on a frontal arc, 640×480, f ≈ 600 px, mild radial distortion, 0.5–0.7 m;
 * ``random`` — :func:`random_rig`: V cameras on a partial sphere (elevation 10–80°, a random azimuth
-  sector) at 0.4–1.2 m looking near the hand, focal lengths 0.7–1.6 × the image width, principal point
-  jitter and, for half the cameras, mild distortion. Drawn anew for every sample.
+  sector) at 0.4–1.2 m looking near the hand, focal lengths such that the hand spans 25–75 % of the
+  image width, principal point jitter and, for half the cameras, mild distortion. Drawn anew for every
+  sample.
 
 :class:`SynthRig` holds the per-view arrays; it converts to and from :class:`handmvnet.geometry.CameraRig`
 (the rig-file type) at the boundary.
@@ -132,8 +133,8 @@ def _rig_from_spec(names: list[str], azel_r: list[tuple[float, float, float]], f
 def preset_rig(name: str) -> SynthRig:
     """A fixed preset rig (``dexycb``, ``ho3d`` or ``mvhand``); see the module docstring."""
     if name == "dexycb":
-        azel = [(0, 35, 0.75), (45, 55, 0.8), (90, 30, 0.7), (135, 50, 0.85), (180, 35, 0.75),
-                (225, 55, 0.8), (270, 30, 0.7), (315, 50, 0.9)]
+        azel = [(0, 35, 0.65), (45, 55, 0.7), (90, 30, 0.6), (135, 50, 0.75), (180, 35, 0.65),
+                (225, 55, 0.7), (270, 30, 0.6), (315, 50, 0.8)]
         return _rig_from_spec([f"cam{i}" for i in range(8)], azel, 615.0, (640, 480),
                               rolls=[2, -3, 1, 4, -2, 3, -1, -4])
     if name == "ho3d":
@@ -153,7 +154,7 @@ def random_rig(rng: np.random.Generator, num_views: int, size: tuple[int, int] =
     """V cameras on a partial sphere around :data:`TARGET` (see the module docstring).
 
     Azimuths are spread over a random sector of 90–360°, elevations 10–80°, distances 0.4–1.2 m; each
-    camera looks at the target plus up to 3 cm of jitter and is rolled by up to ±15°.
+    camera looks at the target plus up to 1.5 cm of jitter and is rolled by up to ±15°.
     """
     w, h = size
     sector = np.deg2rad(rng.uniform(90, 360))
@@ -166,7 +167,8 @@ def random_rig(rng: np.random.Generator, num_views: int, size: tuple[int, int] =
     dist = np.zeros((num_views, 5))
     cfw = np.zeros((num_views, 4, 4))
     for i in range(num_views):
-        f = rng.uniform(0.7, 1.6) * w * np.clip(radius[i] / 0.7, 0.8, 1.5)  # farther cameras zoom in
+        # zoom so that a 20 cm hand spans 25-75 % of the image width (farther cameras zoom in)
+        f = float(np.clip(rng.uniform(0.25, 0.75) * w * radius[i] / 0.2, 0.5 * w, 4.0 * w))
         aspect = rng.uniform(0.98, 1.02)
         k[i] = [[f, 0, (w - 1) / 2 + rng.uniform(-0.03, 0.03) * w],
                 [0, f * aspect, (h - 1) / 2 + rng.uniform(-0.03, 0.03) * h], [0, 0, 1]]
@@ -174,7 +176,7 @@ def random_rig(rng: np.random.Generator, num_views: int, size: tuple[int, int] =
             dist[i] = [rng.uniform(-0.2, 0.05), rng.uniform(-0.02, 0.06), rng.uniform(-1e-3, 1e-3),
                        rng.uniform(-1e-3, 1e-3), 0.0]
         eye = TARGET + _spherical(az[i], el[i], radius[i])
-        cfw[i] = look_at(eye, TARGET + rng.uniform(-0.03, 0.03, 3), roll=np.deg2rad(rng.uniform(-15, 15)))
+        cfw[i] = look_at(eye, TARGET + rng.uniform(-0.015, 0.015, 3), roll=np.deg2rad(rng.uniform(-15, 15)))
     return SynthRig([f"cam{i}" for i in range(num_views)], k, dist, cfw,
                     np.tile(np.array([w, h], np.int64), (num_views, 1)))
 

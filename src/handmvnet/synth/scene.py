@@ -15,10 +15,16 @@ import trimesh
 
 from .renderer import BACKDROP_ID, OCCLUDER_ID, Lighting, Material, MeshObject
 
-#: Linear-RGB skin albedos from very light to very dark (interpolated, then jittered).
+#: Skin albedos from very light to very dark as display values (interpolated, jittered, then made
+#: linear by :func:`linear`).
 SKIN_TONES = np.array([
-    [0.78, 0.55, 0.45], [0.68, 0.45, 0.34], [0.55, 0.34, 0.24], [0.40, 0.23, 0.15], [0.22, 0.12, 0.08],
+    [0.93, 0.78, 0.68], [0.82, 0.62, 0.50], [0.70, 0.50, 0.37], [0.52, 0.35, 0.25], [0.34, 0.22, 0.15],
 ])  # fmt: skip
+
+
+def linear(display_rgb: np.ndarray) -> np.ndarray:
+    """Display (gamma ≈ 2, as the shader writes) RGB → linear RGB."""
+    return np.asarray(display_rgb, np.float64) ** 2
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -27,20 +33,26 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------ lights / materials
 def sample_lighting(rng: np.random.Generator, up: np.ndarray | None = None) -> Lighting:
-    """Ambient 0.12–0.45 (slightly tinted) and 1–3 directional lights, mostly from above."""
+    """Ambient 0.1–0.35 (slightly tinted) and 1–3 directional lights, mostly from above; the total
+    (ambient + lights) is at most 1.1, so lit surfaces keep their colour instead of clipping to white."""
     up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, np.float64)
     tint = rng.uniform(0.85, 1.15, 3)
-    ambient = rng.uniform(0.12, 0.45) * tint / tint.mean()
+    ambient = rng.uniform(0.1, 0.35) * tint / tint.mean()
     n = int(rng.integers(1, 4))
     dirs, cols = [], []
     for i in range(n):
         d = _unit(rng.normal(size=3))
         d = _unit(d - up * (abs(d @ up) + rng.uniform(0.2, 1.0)))  # travelling downwards
-        strength = rng.uniform(0.5, 1.1) if i == 0 else rng.uniform(0.15, 0.6)
+        strength = rng.uniform(0.5, 0.9) if i == 0 else rng.uniform(0.1, 0.4)
         warm = rng.uniform(-0.12, 0.12)
         dirs.append(d)
         cols.append(strength * np.array([1 + warm, 1.0, 1 - warm]))
-    return Lighting(ambient=tuple(ambient), directions=np.array(dirs), colors=np.array(cols))
+    cols = np.array(cols)
+    total = ambient.mean() + cols.mean(1).sum()
+    limit = rng.uniform(0.8, 1.1)
+    if total > limit:
+        ambient, cols = ambient * (limit / total), cols * (limit / total)
+    return Lighting(ambient=tuple(ambient), directions=np.array(dirs), colors=cols)
 
 
 def sample_skin(rng: np.random.Generator) -> Material:
@@ -48,8 +60,9 @@ def sample_skin(rng: np.random.Generator) -> Material:
     t = rng.uniform(0, len(SKIN_TONES) - 1)
     i = min(int(t), len(SKIN_TONES) - 2)
     base = SKIN_TONES[i] * (1 - (t - i)) + SKIN_TONES[i + 1] * (t - i)
-    base = np.clip(base * rng.uniform(0.9, 1.1, 3), 0, 1)
-    redder = np.clip(base * np.array([1.08, 0.88, 0.85]), 0, 1)  # blotches, creases
+    base = np.clip(base * rng.uniform(0.93, 1.07, 3), 0, 1)
+    redder = np.clip(base * np.array([1.04, 0.9, 0.88]), 0, 1)  # blotches, creases
+    base, redder = linear(base), linear(redder)
     return Material(color=tuple(base), color2=tuple(redder), pattern="mottled",
                     tex_scale=float(rng.uniform(40, 140)), tex_strength=float(rng.uniform(0.08, 0.3)),
                     specular=float(rng.uniform(0.03, 0.3)), shininess=float(rng.uniform(6, 40)),
@@ -59,8 +72,10 @@ def sample_skin(rng: np.random.Generator) -> Material:
 
 def sample_object_material(rng: np.random.Generator) -> Material:
     """A material for an occluder or table: random colours and a random procedural pattern."""
-    c1 = rng.uniform(0.05, 0.9, 3)
-    c2 = np.clip(c1 * rng.uniform(0.3, 1.3, 3), 0, 1) if rng.random() < 0.6 else rng.uniform(0.05, 0.9, 3)
+    grey = rng.uniform(0.15, 0.85)
+    c1 = grey + rng.uniform(0.1, 0.9) * (rng.uniform(0.05, 0.95, 3) - grey)  # random saturation
+    c2 = np.clip(c1 * rng.uniform(0.5, 1.2, 3), 0, 1) if rng.random() < 0.6 else rng.uniform(0.1, 0.9, 3)
+    c1, c2 = linear(np.clip(c1, 0, 1)), linear(c2)
     pattern = str(rng.choice(["plain", "mottled", "checker", "stripes", "wood"],
                              p=[0.25, 0.25, 0.15, 0.2, 0.15]))
     return Material(color=tuple(c1), color2=tuple(c2), pattern=pattern, tex_scale=float(rng.uniform(8, 60)),
