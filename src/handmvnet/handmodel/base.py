@@ -115,7 +115,7 @@ class HandModel(nn.Module):
         offsets = self.pose_offsets(rotations)
         weights = self.skin_weights.to(dtype)
         if offsets is None and v_rest.shape[0] == 1:
-            verts = lbs.blend_fixed(self._skin_points(dtype), T)
+            verts = lbs.blend_grouped(self._skin_groups(dtype), T, self.num_vertices)
         else:
             v = v_rest.expand(B, -1, 3)
             if offsets is not None:
@@ -132,14 +132,20 @@ class HandModel(nn.Module):
             verts, joints = verts + t, joints + t
         return HandOutput(verts, joints, rotations)
 
-    def _skin_points(self, dtype: torch.dtype) -> torch.Tensor:
-        key = (dtype, self.template_vertices.device, self.template_vertices.data_ptr())
-        cache = getattr(self, "_skin_points_cache", None)
-        if cache is None or cache[0] != key:
-            pts = lbs.skinning_points(self.template_vertices.to(dtype), self.skin_weights.to(dtype))
-            object.__setattr__(self, "_skin_points_cache", (key, pts))
-            return pts
-        return cache[1]
+    def _skin_groups(self, dtype: torch.dtype) -> list:
+        """Cached per-group skinning products for :func:`lbs.blend_grouped` (rebuilt if the buffers
+        change dtype, device or storage)."""
+        key = (dtype, self.template_vertices.device, self.template_vertices.data_ptr(),
+               self.skin_weights.data_ptr())
+        cache = getattr(self, "_skin_groups_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        pts = lbs.skinning_points(self.template_vertices.to(dtype), self.skin_weights.to(dtype))
+        pts = pts.reshape(self.num_vertices, 16, 4)
+        groups = [(s, e, js, pts[s:e, list(js)].reshape(e - s, 4 * len(js)).contiguous())
+                  for s, e, js in lbs.skinning_groups(self.skin_weights)]
+        object.__setattr__(self, "_skin_groups_cache", (key, groups))
+        return groups
 
 
 class OpenHandModel(HandModel):

@@ -129,6 +129,51 @@ def blend_fixed(points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
     return out.reshape(-1, B, 3).permute(1, 0, 2)
 
 
+#: Joint sets that skinning groups are drawn from (palm + knuckles, then each finger chain + root).
+GROUP_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
+    (0, 1 + 3 * f, 2 + 3 * f, 3 + 3 * f) for f in range(5)
+)
+
+
+def skinning_groups(weights: torch.Tensor) -> list[tuple[int, int, tuple[int, ...]]]:
+    """Runs ``(start, end, joints)`` of consecutive vertices whose non-zero weights all lie in one of
+    :data:`GROUP_JOINTS` (else in all 16 joints). Vertices sorted by group give a handful of runs."""
+    support = (weights > 0).cpu()
+    ids = []
+    for row in support:
+        nz = set(torch.nonzero(row).flatten().tolist())
+        ids.append(next((g for g, js in enumerate(GROUP_JOINTS) if nz <= set(js)), len(GROUP_JOINTS)))
+    runs = []
+    start = 0
+    for i in range(1, len(ids) + 1):
+        if i == len(ids) or ids[i] != ids[start]:
+            g = ids[start]
+            runs.append((start, i, GROUP_JOINTS[g] if g < len(GROUP_JOINTS) else tuple(range(16))))
+            start = i
+    return runs
+
+
+def blend_grouped(groups: list[tuple[int, int, tuple[int, ...], torch.Tensor]], transforms: torch.Tensor,
+                  num_vertices: int) -> torch.Tensor:
+    """(B, N, 3) skinned vertices of a shared rest mesh, one small GEMM per vertex group.
+
+    ``groups``: ``(start, end, joints, points)`` with ``points`` (end − start, 4·len(joints)) the
+    products ``w_vk · [v, 1]`` of those vertices and joints (see :func:`skinning_points`);
+    ``transforms`` (B, 16, 3, 4). Equal to :func:`blend_fixed` when no weight falls outside its
+    group, and several times cheaper (a vertex is bound to 4–6 joints, not 16).
+    """
+    B = transforms.shape[0]
+    t = transforms.permute(1, 3, 0, 2).reshape(16, 4, B * 3)  # (16, 4, B·3)
+    if torch.is_grad_enabled() and (transforms.requires_grad or any(g[3].requires_grad for g in groups)):
+        parts = [points @ t[list(joints)].reshape(4 * len(joints), B * 3) for _, _, joints, points in groups]
+        out = torch.cat(parts, 0)  # runs are consecutive and cover 0..N
+    else:  # write each group straight into its rows
+        out = transforms.new_empty(num_vertices, B * 3)
+        for start, end, joints, points in groups:
+            torch.mm(points, t[list(joints)].reshape(4 * len(joints), B * 3), out=out[start:end])
+    return out.reshape(num_vertices, B, 3).permute(1, 0, 2)
+
+
 def skinning_points(vertices: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """(N, 16·4) ``w_vk · [v, 1]`` for rest vertices (N, 3) and skinning weights (N, 16)."""
     vh = torch.cat([vertices, torch.ones_like(vertices[:, :1])], -1)  # (N, 4)

@@ -321,17 +321,32 @@ def _generate_mesh(step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
     return verts, faces
 
 
+#: Region of each MANO16 joint: 0 palm (root), 1 index, 2 middle, 3 little, 4 ring, 5 thumb.
+REGION16: tuple[int, ...] = (0,) + tuple(1 + (k - 1) // 3 for k in range(1, 16))
+#: Joints a vertex of each region may be bound to: palm vertices blend with the first joint of
+#: every finger (knuckles), finger vertices with their own chain and the root only.
+REGION_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
+    (0, 1 + 3 * f, 2 + 3 * f, 3 + 3 * f) for f in range(5)
+)
+
+
 def _skin_weights(verts: np.ndarray, faces: np.ndarray, tau: float = 0.0025, rounds: int = 6,
                   cut: float = 1e-3) -> np.ndarray:
     prims = _primitives()
     d = np.full((len(verts), 16), np.inf)
     for part, fn in prims:
         d[:, part] = np.minimum(d[:, part], fn(verts, behind=1.5))
-    w = np.exp(-(d - d.min(1, keepdims=True)) / tau)
+    # Hard regions first (nearest primitive), so that touching fingers do not share weights.
+    region = np.asarray(REGION16)[d.argmin(1)]
+    allowed = np.zeros((len(verts), 16), bool)
+    for r, joints in enumerate(REGION_JOINTS):
+        allowed[np.ix_(region == r, joints)] = True
+    w = np.where(allowed, np.exp(-(d - d.min(1, keepdims=True)) / tau), 0.0)
     w /= w.sum(1, keepdims=True)
     L = _neighbours(faces, len(verts))
     for _ in range(rounds):
-        w = 0.5 * w + 0.5 * (L @ w)
+        w = np.where(allowed, 0.5 * w + 0.5 * (L @ w), 0.0)
+        w /= w.sum(1, keepdims=True)
     w[w < cut] = 0.0
     return w / w.sum(1, keepdims=True)
 
@@ -340,6 +355,14 @@ def _skin_weights(verts: np.ndarray, faces: np.ndarray, tau: float = 0.0025, rou
 def _right_template() -> Template:
     verts, faces = _generate_mesh()
     weights = _skin_weights(verts, faces)
+    # Order the vertices by skinning group (palm, then each finger) so that skinning runs one small
+    # GEMM per group (see handmvnet.handmodel.lbs.blend_grouped).
+    group = np.array([next(g for g, js in enumerate(REGION_JOINTS) if set(np.nonzero(w)[0]) <= set(js))
+                      for w in weights])
+    order = np.argsort(group, kind="stable")
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    verts, weights, faces = verts[order], weights[order], inverse[faces]
     return Template(verts.astype(np.float32), faces, rest_joints().astype(np.float32),
                     weights.astype(np.float32))
 
