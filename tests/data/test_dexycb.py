@@ -202,3 +202,19 @@ def test_index_cache(dex, tmp_path):
     c = build_dataset("dexycb", root, "train", cache_dir=cache)
     np.testing.assert_allclose(c.load_raw(3, decode=False)["joints_2d"],
                                a.load_raw(3, decode=False)["joints_2d"] + 1.0)
+
+
+def test_view_subset_by_serial(dex):
+    root, info = dex
+    other = SERIALS[5]
+    ds = build_dataset("dexycb", root, "val", views=[other, MASTER_SERIAL])
+    full = build_dataset("dexycb", root, "val")
+    s, f = ds.get_raw(0), full.load_raw(0)
+    assert s["view_names"] == [other, MASTER_SERIAL]
+    i = f["view_names"].index(other)
+    np.testing.assert_array_equal(s["images"][0], f["images"][i])
+    np.testing.assert_array_equal(s["joints_2d"][0], f["joints_2d"][i])
+    subj, seq, frame = s["key"].split("/")
+    want = transform(info["cam_from_master"][5], info["truth"][(subj, seq, int(frame))][0])
+    np.testing.assert_allclose(s["joints_ref"], want, atol=1e-5)
+    assert reprojection_px(s).max() < 1e-3

@@ -84,6 +84,13 @@ def _need(d: dict[str, Any], key: str, path: Path) -> Any:
     return d[key]
 
 
+def _inside(joints_2d: np.ndarray, images: list[np.ndarray | None]) -> np.ndarray:
+    """(V, 21) float32: 1 where a joint (V, 21, 2) lies inside its image (640×480 when not decoded)."""
+    size = np.array([(im.shape[1], im.shape[0]) if im is not None else (640, 480) for im in images],
+                    np.float64)[:, None, :]
+    return ((joints_2d >= -0.5) & (joints_2d <= size - 0.5)).all(-1).astype(np.float32)
+
+
 class DexYCBMultiView(MultiViewDataset):
     """DexYCB-MV samples of one S0 split (see the module docstring).
 
@@ -267,7 +274,7 @@ class DexYCBMultiView(MultiViewDataset):
             "dist": np.zeros((v, 5), np.float32),
             "cam_from_ref": cam_from_ref.astype(np.float32),
             "joints_2d": self._joints_2d[index].copy(),
-            "joints_vis": np.ones((v, 21), np.float32),
+            "joints_vis": _inside(self._joints_2d[index], images),
             "joints_ref": ref["joint_3d"][0].astype(np.float32),
             "mano_pose": ref["pose_m"][0, :48].astype(np.float32),
             "mano_pose_format": "pca45",
