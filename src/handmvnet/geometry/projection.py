@@ -146,7 +146,7 @@ def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations:
 
 
 def undistort_points(points_img: Tensor, K: Tensor, dist: Tensor | None, output: str = "pixels",
-                     iterations: int = 8) -> Tensor:
+                     iterations: int = 6) -> Tensor:
     """Remove lens distortion from pixel points (..., N, 2) (like ``cv2.undistortPoints``).
 
     Args:
