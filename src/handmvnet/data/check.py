@@ -98,6 +98,9 @@ def check_dataset(root: str | Path, format: str, splits: Sequence[str] | None = 
                     f"mean {np.mean(errs):.2f} px over {len(errs)} samples (large = wrong convention)")
             except InputError:
                 pass
+    if report.counts and not any(report.counts.values()):
+        report.add(DatasetError(f"no samples in any split: is this a '{format}' tree? "
+                                "(see docs/datasets.md)", root))
     return report
 
 

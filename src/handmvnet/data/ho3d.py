@@ -114,6 +114,8 @@ class HO3DMultiView(MultiViewDataset):
         self.root, self.split, self.convention = Path(root), split, cam_order_convention
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", self.root)
+        if not (self.root / "train").is_dir() and not (self.root / "evaluation").is_dir():
+            raise DatasetError("no train/ or evaluation/ folder: not an HO3D v3 tree", self.root)
         self._calib: dict[str, np.ndarray] = {}
         self.index: list[tuple[str, str, list[Path]]] = []  # (sequence, frame, camera folders in digit order)
         for seq in TRAIN_SEQUENCES if split == "train" else TEST_SEQUENCES:
