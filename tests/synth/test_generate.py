@@ -162,3 +162,19 @@ def test_given_poses_are_rendered(tmp_path):
         d_out = np.linalg.norm(s["joints_world"][:, None] - s["joints_world"][None], axis=-1)
         np.testing.assert_allclose(d_out, d_given, atol=1e-5)
         assert s["joints_vis"].sum() > 0
+
+
+def test_rig_file_with_distortion(tmp_path):
+    from handmvnet.synth.rigs import preset_rig
+
+    rig = preset_rig("mvhand").resized((96, 72))
+    path = tmp_path / "my_rig.yaml"
+    rig.to_camera_rig().to_file(path)
+    out = tmp_path / "filerig"
+    assert main(["synth", "--out", str(out), "--samples", "2", "--rig", str(path), "--quiet"]) == 0
+    s = read_sample(out, 1)
+    np.testing.assert_allclose(s["dist"], rig.dist, atol=1e-7)
+    assert s["images"][0].shape == (72, 96, 3)
+    for v in range(4):
+        uv = cv_project(s["joints_world"], s["intrinsics"][v], s["dist"][v], s["cam_from_world"][v])
+        np.testing.assert_allclose(s["joints_2d"][v], uv, atol=1e-3)
