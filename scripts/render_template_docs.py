@@ -80,6 +80,22 @@ def render(ctx, v: np.ndarray, f: np.ndarray, R: np.ndarray, size: int) -> Image
     return img
 
 
+def pose(model, mcp, pip, dip, thumb_abd: float) -> np.ndarray:
+    """Vertices (N, 3) of a pose given as flexion angles (radians) per finger (thumb, index, middle,
+    ring, little) about the IK's rest flexion axes; the thumb also swings towards the palm."""
+    from handmvnet.handmodel.ik import FINGER_LEVEL16, rest_flex_axes
+
+    rest = model.rest_joints[None]
+    d, a = rest_flex_axes(model, rest)
+    rot = torch.eye(3).repeat(1, 16, 1, 1)
+    for f in range(5):
+        for lv, ang in enumerate((mcp[f], pip[f], dip[f])):
+            rot[0, FINGER_LEVEL16[f][lv]] = axis_angle_to_matrix(a[0, f, lv] * ang)
+    n = torch.linalg.cross(d[0, 0, 0], a[0, 0, 0], dim=-1)
+    rot[0, FINGER_LEVEL16[0][0]] = axis_angle_to_matrix(n * thumb_abd) @ rot[0, FINGER_LEVEL16[0][0]]
+    return model(rot).vertices[0].detach().numpy()
+
+
 def main() -> None:
     import moderngl
 
@@ -91,14 +107,10 @@ def main() -> None:
     model = load_hand_model("open")
     f = model.faces.numpy()
     poses = {"rest": model.template_vertices.numpy()}
-    rot = torch.eye(3).repeat(1, 16, 1, 1)
-    flex = {1: 0.5, 2: 0.7, 3: 0.4, 4: 0.9, 5: 1.1, 6: 0.6, 7: 1.3, 8: 1.4, 9: 0.8, 10: 1.1, 11: 1.3,
-            12: 0.7, 13: 0.0, 14: 0.3, 15: 0.5}
-    aa = torch.zeros(1, 16, 3)
-    for k, a in flex.items():
-        aa[0, k] = torch.tensor([0.0, 0.0, -a]) if k < 13 else torch.tensor([0.0, 0.2 * a, -a])
-    rot = axis_angle_to_matrix(aa)
-    poses["posed"] = model(rot).vertices[0].detach().numpy()
+    poses["grasp"] = pose(model, mcp=(0.35, 0.7, 0.8, 0.9, 1.0), pip=(0.5, 1.0, 1.1, 1.1, 1.2),
+                          dip=(0.4, 0.6, 0.7, 0.7, 0.7), thumb_abd=0.5)
+    poses["point"] = pose(model, mcp=(0.3, 0.0, 1.5, 1.5, 1.5), pip=(0.6, 0.05, 1.6, 1.6, 1.6),
+                          dip=(0.5, 0.05, 1.0, 1.0, 1.0), thumb_abd=0.8)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tiles = []
