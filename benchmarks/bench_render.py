@@ -12,7 +12,9 @@ Two figures per workload:
 * ``full``: everything a sample needs except the disk write — pose, skinning, scene, rasterising,
   distortion warp, background, sensor effects, JPEG encoding, labels and visibility;
 * ``render``: the time inside ``Renderer.render`` only (rasterising + read-back + warp), summed over the
-  workers, as views/s of W workers.
+  workers, as views/s of W workers;
+* ``CPU``: the workers' CPU time per view (llvmpipe's threads included) and the throughput it allows
+  on min(W, cores) free cores — the load-independent figure when other jobs share the machine.
 
 The machine may be shared: the script prints ``uptime``'s load averages before and after.
 
@@ -45,11 +47,11 @@ def _init(config, threads: int, barrier) -> None:
     barrier.wait()
 
 
-def _work(index: int) -> tuple[int, float]:
+def _work(index: int) -> tuple[int, float, float]:
     gen = _GEN["gen"]
-    before = gen.render_seconds
+    before, cpu = gen.render_seconds, time.process_time()
     sample = gen.make(index)
-    return len(sample.images), gen.render_seconds - before
+    return len(sample.images), gen.render_seconds - before, time.process_time() - cpu
 
 
 def load() -> str:
@@ -67,18 +69,21 @@ def bench(name: str, config, workers: int, seconds: float) -> None:
     with ctx.Pool(workers, initializer=_init, initargs=(config, threads, barrier)) as pool:
         barrier.wait()
         start = time.perf_counter()
-        views, render_s, i = 0, 0.0, 0
+        views, render_s, cpu_s, i = 0, 0.0, 0.0, 0
         pending = []
         while time.perf_counter() - start < seconds or pending:
             while len(pending) < 2 * workers and time.perf_counter() - start < seconds:
                 pending.append(pool.apply_async(_work, (i,)))
                 i += 1
-            v, r = pending.pop(0).get()
+            v, r, c = pending.pop(0).get()
             views += v
             render_s += r
+            cpu_s += c
         elapsed = time.perf_counter() - start
     print(f"{name:>8}: full {views / elapsed:7.1f} views/s ({i} samples, {views} views, {elapsed:.1f} s); "
-          f"render only {views / (render_s / workers):7.1f} views/s  [{workers} workers]")
+          f"render only {views / (render_s / workers):7.1f} views/s  [{workers} workers]; "
+          f"CPU {1000 * cpu_s / views:.1f} ms/view → {views / cpu_s * min(workers, os.cpu_count() or 1):.1f} "
+          f"views/s if the cores were free")
 
 
 def main() -> None:
