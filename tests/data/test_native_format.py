@@ -81,6 +81,23 @@ def test_round_trip_with_rig(dataset):
     assert read_splits(root) == {"train": ["000000", "000001"], "val": ["000002"], "test": []}
 
 
+def test_depth_round_trip(tmp_path, rng):
+    root = tmp_path / "depth"
+    w = NativeWriter(root, make_rig(), V)
+    a = sample_arrays(rng)
+    depths = [rng.uniform(0.3, 2.0, (H, W)) for _ in range(V)]
+    depths[0][:3] = np.inf  # nothing drawn
+    w.write_sample(0, a["images"], a["joints_world"], a["joints_2d"], a["joints_vis"], depths=depths)
+    s = read_sample(root, 0)
+    assert np.isnan(s["depths"][0][:3]).all()
+    np.testing.assert_allclose(s["depths"][0][3:], depths[0][3:], atol=5e-4)  # millimetre steps
+    np.testing.assert_allclose(s["depths"][1], depths[1], atol=5e-4)
+    assert "depths" not in read_sample(root, 0, depths=False)
+    (root / "samples" / "000000" / "depth_1.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    with pytest.raises(DatasetError, match="depth_1.png"):
+        read_sample(root, 0)
+
+
 def test_per_sample_cameras_without_rig(tmp_path, rng):
     root = tmp_path / "own"
     w = NativeWriter(root, None, V)  # jpg

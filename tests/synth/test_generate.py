@@ -153,9 +153,18 @@ def test_given_poses_are_rendered(tmp_path):
     np.savez(tmp_path / "poses.npz", joints=joints)
     out = tmp_path / "given"
     assert main(["synth", "--out", str(out), "--poses", str(tmp_path / "poses.npz"), "--rig", "ho3d",
-                 "--image-size", "80x60", "--quiet"]) == 0
+                 "--image-size", "80x60", "--quiet", "--depth"]) == 0
     assert list_samples(out) == ["000000", "000001"]
     for i in range(2):
+        s = read_sample(out, i)
+        # the depth map is the camera z of the rendered surfaces: near the visible joints, within the
+        # visibility tolerance in front of them
+        for v in range(5):
+            zc = (s["cam_from_world"][v, :3, :3] @ s["joints_world"].T).T[:, 2] + s["cam_from_world"][v, 2, 3]
+            for j in np.nonzero(s["joints_vis"][v])[0]:
+                x, y = np.round(s["joints_2d"][v, j]).astype(int)
+                near = s["depths"][v][max(y - 1, 0):y + 2, max(x - 1, 0):x + 2]
+                assert np.nanmax(near) >= zc[j] - 0.026
         s = read_sample(out, i)
         # the articulation is kept (rigidly moved in front of the cameras): same pairwise distances
         d_given = np.linalg.norm(joints[i][:, None] - joints[i][None], axis=-1)

@@ -52,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--occluders", type=float, default=0.5, help="probability of occluding objects")
     p.add_argument("--no-vertices", action="store_true", help="do not store mesh vertices")
     p.add_argument("--no-masks", action="store_true", help="do not store hand masks")
+    p.add_argument("--depth", action="store_true", help="also store depth maps (16-bit PNG, millimetres)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -73,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     config = SynthConfig(rig=args.rig, num_views=args.views, image_size=args.image_size, seed=args.seed,
                          image_format=args.format, poses=args.poses, backgrounds=args.backgrounds,
                          side=args.side, occluder_probability=args.occluders,
-                         store_vertices=not args.no_vertices, store_masks=not args.no_masks)
+                         store_vertices=not args.no_vertices, store_masks=not args.no_masks,
+                         store_depth=args.depth)
     result = generate_dataset(config, args.out, samples, workers=args.workers,
                               split_fractions=args.split_fractions, progress=not args.quiet)
     print(f"{result['root']}: {result['generated']} sample(s) rendered, {result['skipped']} already there")

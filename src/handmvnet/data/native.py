@@ -193,7 +193,22 @@ def _find_image(folder: Path, stem: str) -> Path:
     return folder / f"{stem}.jpg"  # the error names the expected file
 
 
-def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bool = True) -> dict[str, Any]:
+def _read_depth(path: Path) -> np.ndarray:
+    """A 16-bit millimetre depth PNG → (H, W) float32 metres, NaN where 0 (no surface)."""
+    from .base import check_image_bytes, read_bytes
+
+    data = read_bytes(path)
+    check_image_bytes(data, path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint16 or img.ndim != 2:
+        raise DatasetError("not a 16-bit single-channel depth PNG", path)
+    depth = img.astype(np.float32) / 1000.0
+    depth[img == 0] = np.nan
+    return depth
+
+
+def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bool = True,
+                depths: bool = True) -> dict[str, Any]:
     """Read one sample of a native dataset, raw: world frame, full distorted images, numpy.
 
     Returns ``images`` (list of V uint8 (H, W, 3) RGB; omitted when not ``decode``), ``image_paths``
@@ -201,7 +216,8 @@ def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bo
     ``image_size`` (V, 2) int [W, H], ``joints_world`` (21, 3) float32 metres, ``joints_2d`` (V, 21, 2)
     float32 px, ``joints_vis`` (V, 21) float32 (1 = visible), ``view_names`` (V str), ``hand_side``,
     ``key`` (the id); optional ``boxes`` (V, 4) float32 xyxy px, ``vertices_world`` (N, 3) float32,
-    ``masks`` (list of V uint8 (H, W), 255 = hand; when present and ``masks`` is set).
+    ``masks`` (list of V uint8 (H, W), 255 = hand; when present and ``masks`` is set), ``depths`` (list of
+    V float32 (H, W) camera-frame z in metres, NaN = no surface; when present and ``depths`` is set).
 
     Missing or corrupt files raise :class:`DatasetError` naming the file.
     """
@@ -256,6 +272,10 @@ def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bo
         mpaths = [folder / f"mask_{i}.png" for i in range(v)]
         if any(p.is_file() for p in mpaths):
             out["masks"] = [read_image(p)[..., 0] for p in mpaths]
+    if depths:
+        dpaths = [folder / f"depth_{i}.png" for i in range(v)]
+        if any(p.is_file() for p in dpaths):
+            out["depths"] = [_read_depth(p) for p in dpaths]
     return out
 
 
@@ -365,7 +385,8 @@ class NativeWriter:
                      joints_2d: np.ndarray, joints_vis: np.ndarray,
                      cameras: Mapping[str, np.ndarray] | None = None,
                      boxes: np.ndarray | None = None, vertices_world: np.ndarray | None = None,
-                     masks: Sequence[np.ndarray] | None = None, hand_side: str | None = None,
+                     masks: Sequence[np.ndarray] | None = None, depths: Sequence[np.ndarray] | None = None,
+                     hand_side: str | None = None,
                      overwrite: bool = False) -> Path:
         """Write one sample atomically and return its folder.
 
@@ -374,7 +395,9 @@ class NativeWriter:
         ``joints_vis`` (V, 21) 0/1; ``cameras`` per-sample cameras overriding rig.json, a mapping with
         ``intrinsics`` (V, 3, 3), ``dist`` (V, 5), ``cam_from_world`` (V, 4, 4) and optionally
         ``image_size`` (V, 2) [W, H] — required when the writer has no rig; ``boxes`` (V, 4) xyxy px;
-        ``vertices_world`` (N, 3) metres; ``masks`` V (H, W) bool/uint8 hand masks (nonzero = hand).
+        ``vertices_world`` (N, 3) metres; ``masks`` V (H, W) bool/uint8 hand masks (nonzero = hand);
+        ``depths`` V (H, W) camera-frame z in metres (inf / NaN / ≤ 0 = no surface), stored as 16-bit
+        millimetre PNGs.
         """
         sid = sample_id(key)
         final = self.samples_dir / sid
@@ -408,6 +431,8 @@ class NativeWriter:
             labels["hand_side"] = np.array(str(hand_side))
         if masks is not None and len(masks) != v:
             raise DatasetError(f"{len(masks)} masks for {v} views", final)
+        if depths is not None and len(depths) != v:
+            raise DatasetError(f"{len(depths)} depth maps for {v} views", final)
 
         tmp = self.samples_dir / f".tmp-{sid}"
         if tmp.exists():
@@ -423,6 +448,13 @@ class NativeWriter:
                 if not ok:
                     raise DatasetError("cannot encode mask", final / f"mask_{i}.png")
                 (tmp / f"mask_{i}.png").write_bytes(buf.tobytes())
+            for i, d in enumerate(depths or ()):
+                d = np.asarray(d, np.float64)
+                mm = np.where(np.isfinite(d) & (d > 0), np.clip(np.round(d * 1000.0), 1, 65535), 0)
+                ok, buf = cv2.imencode(".png", mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                if not ok:
+                    raise DatasetError("cannot encode depth", final / f"depth_{i}.png")
+                (tmp / f"depth_{i}.png").write_bytes(buf.tobytes())
             np.savez(tmp / "labels.npz", **labels)
             if final.exists():
                 shutil.rmtree(final)

@@ -62,6 +62,7 @@ class SynthConfig:
     table_probability: float = 0.6
     store_vertices: bool = True
     store_masks: bool = True
+    store_depth: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     def fingerprint(self) -> dict[str, Any]:
@@ -269,7 +270,7 @@ class SampleGenerator:
             joints_vis=np.stack(vis).astype(np.uint8),
             cameras=None if self.fixed_rig is not None else rig.cameras(),
             boxes=boxes, vertices_world=verts.astype(np.float32) if cfg.store_vertices else None,
-            masks=masks if cfg.store_masks else None, depth=depths)
+            masks=masks if cfg.store_masks else None, depth=depths if cfg.store_depth else [])
 
     def _encode(self, rng: np.random.Generator, img: np.ndarray) -> bytes | np.ndarray:
         """JPEG bytes at a random quality (compression artefacts), or PNG after an occasional JPEG
@@ -323,7 +324,8 @@ def _worker_make(index: int) -> int:
 
 def write_sample(writer: Any, index: int, s: GeneratedSample) -> None:
     writer.write_sample(index, s.images, s.joints_world, s.joints_2d, s.joints_vis, cameras=s.cameras,
-                        boxes=s.boxes, vertices_world=s.vertices_world, masks=s.masks)
+                        boxes=s.boxes, vertices_world=s.vertices_world, masks=s.masks,
+                        depths=s.depth if s.depth else None)
 
 
 def generate_dataset(config: SynthConfig, out: str | Path, samples: int, workers: int = 1,
