@@ -308,6 +308,18 @@ def test_small_backbones_declare_levels():
         assert out.joints.shape == (1, 21, 3)
 
 
+def test_hrnet_variant_forward():
+    """HRNet-W40, all four branches sampled (64² input here: branches 16/8/4/2, an 8×8 heatmap)."""
+    cfg = to_dict(model_config_from("dexycb_handmvnet_hr"))
+    cfg["input_size"] = 64
+    model = handmvnet.build_model(cfg).eval()
+    assert model.backbone.channels == [40, 80, 160, 320] and model.backbone.reductions == [4, 8, 16, 32]
+    assert model.heatmap_size == 8 and model.token_dim == 312
+    with torch.no_grad():
+        out = model(**make_inputs(1, 2))
+    assert out.heatmaps.shape == (1, 2, 21, 8, 8) and torch.isfinite(out.joints).all()
+
+
 def test_resnet34_trunk_from_config():
     model = handmvnet.build_model(tiny_config(**{"backbone.name": "resnet34"})).eval()
     assert model.backbone.channels == [128] and model.backbone.reductions == [4]
