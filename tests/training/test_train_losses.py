@@ -63,6 +63,21 @@ def test_projection_matches_opencv(rng):
     np.testing.assert_allclose(proj.numpy(), batch["joints_2d_crop"].numpy(), atol=2e-3)
 
 
+def test_projection_with_distortion_matches_opencv(rng):
+    batch = _batch(rng, B=1, V=2)
+    dist = np.array([-0.2, 0.05, 0.001, -0.002, 0.01])
+    joints_ref = (batch["joints_rel"] + batch["root_ref"][:, None]).double()
+    proj, _ = project_to_crops(joints_ref, batch["cam_from_ref"], batch["intrinsics"], batch["boxes"], S,
+                               torch.tensor(dist).expand(1, 2, 5))
+    for v in range(2):
+        c = batch["cam_from_ref"][0, v].double().numpy()
+        K = batch["intrinsics"][0, v].double().numpy()
+        pts, _ = cv2.projectPoints(joints_ref[0].numpy(), cv2.Rodrigues(c[:3, :3])[0], c[:3, 3], K, dist)
+        box = batch["boxes"][0, v].double().numpy()
+        ref = (pts[:, 0] - box[:2]) * S / (box[2] - box[0]) - 0.5
+        np.testing.assert_allclose(proj[0, v].numpy(), ref, atol=2e-3)
+
+
 def test_all_terms_zero_at_ground_truth(rng):
     batch = _batch(rng)
     out = Out(batch["joints_rel"].clone(), batch["joints_2d_crop"].clone(), batch["heatmaps"].clone())

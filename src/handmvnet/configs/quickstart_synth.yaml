@@ -4,7 +4,15 @@
 #   handmvnet eval --checkpoint runs/quickstart_synth-*/checkpoints/best.ckpt --data data/synth_quickstart
 # (scripts/quickstart.sh runs all three.) The run stops after `trainer.max_time` whatever the CPU's speed.
 name: quickstart_synth
-model: cpu_small          # configs/models/cpu_small.yaml: ResNet18 to layer3, 128 px crops, 3 fusion layers
+# configs/models/cpu_tiny.yaml (ResNet18 to layer2 at stride 1, 64 px crops, 16x16 heatmaps, 3 fusion
+# layers) with wider tokens and decoder: ~0.9 M parameters. On 2 cores it trains ~4x more steps in the
+# budget than cpu_small (128 px), which matters more than width for a 15-minute run.
+model: cpu_tiny
+model_overrides:
+  head: {hidden: 64}
+  sampler: {channels: [64]}
+  fusion: {heads: 4, head_dim: 32, ff_dim: 128}
+  decoder: {hidden: [128, 64]}
 protocol: dexycb          # AUC over 0-20 mm
 data:
   format: native
@@ -16,7 +24,7 @@ data:
   limit_val_samples: 96   # keeps each validation to a few seconds
 loss: {}                  # the paper's weights: 10 heatmap, 1 2D, 1 3D (mm), 1 G2D, 0.5 P2D
 optim: {lr: 1.0e-3, weight_decay: 0.05}   # 10x the paper's lr: a 15-minute budget, not 100 epochs
-schedule: {milestones: [900, 1300], gamma: 0.3, interval: step}
+schedule: {milestones: [1000, 1300], gamma: 0.3, interval: step}
 trainer:
   accelerator: cpu
   devices: 1
@@ -25,9 +33,9 @@ trainer:
   max_time: "00:00:15:00"
   accumulate_grad_batches: 1
   gradient_clip_val: 1.0
-  val_check_interval: 100        # optimiser steps between validations (also writes best.ckpt)
+  val_check_interval: 150        # optimiser steps between validations (also writes best.ckpt)
   check_val_every_n_epoch: 1
   log_every_n_steps: 10
-  checkpoint_every_n_steps: 100  # last.ckpt for --resume
+  checkpoint_every_n_steps: 150  # last.ckpt for --resume
   seed: 0
 logging: {csv: true, tensorboard: true, progress_bar: true, picture_every_n_steps: 200, picture_views: 4}

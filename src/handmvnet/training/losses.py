@@ -13,9 +13,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from ..geometry.crops import crop_from_img
+from ..geometry.projection import distort
 
 #: the smallest depth (m) a projected point may have; keeps the reprojection losses finite for a wild
 #: early prediction that falls behind a camera
@@ -46,15 +48,16 @@ def joints_3d_loss_mm(pred_rel: Tensor, gt_rel: Tensor) -> Tensor:
 
 
 def project_to_crops(joints_ref: Tensor, cam_from_ref: Tensor, intrinsics: Tensor, boxes: Tensor,
-                     crop_size: int) -> tuple[Tensor, Tensor]:
+                     crop_size: int, dist: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Project 3D joints of the reference frame into every view's crop.
 
     Args:
         joints_ref: (B, J, 3) metres, view-0 camera frame.
         cam_from_ref: (B, V, 4, 4) rigid maps reference frame → camera v.
-        intrinsics: (B, V, 3, 3) full-image pinhole matrices (distortion is not modelled here).
+        intrinsics: (B, V, 3, 3) full-image pinhole matrices.
         boxes: (B, V, 4) crop boxes xyxy in full-image px.
         crop_size: S, the crop's side in px.
+        dist: (B, V, 5) OpenCV distortion or None (the labels are distorted pixels, so is this).
 
     Returns:
         (B, V, J, 2) crop px and (B, V, J) bool "in front of the camera".
@@ -64,9 +67,13 @@ def project_to_crops(joints_ref: Tensor, cam_from_ref: Tensor, intrinsics: Tenso
     pts_cam = joints_ref.float()[:, None] @ R.transpose(-1, -2) + t[..., None, :]  # (B, V, J, 3)
     z = pts_cam[..., 2:3]
     in_front = z[..., 0] > MIN_DEPTH
-    uv1 = pts_cam / z.clamp_min(MIN_DEPTH)
-    pts_img = uv1 @ intrinsics.float().transpose(-1, -2)  # (B, V, J, 3)
-    return crop_from_img(pts_img[..., :2], boxes.float(), crop_size), in_front
+    norm = pts_cam[..., :2] / z.clamp_min(MIN_DEPTH)  # (B, V, J, 2)
+    if dist is not None:
+        norm = distort(norm, dist.float())  # dist (B, V, 5) broadcasts over the J points
+    K = intrinsics.float()[..., None, :, :]  # (B, V, 1, 3, 3)
+    pts_img = torch.stack([K[..., 0, 0] * norm[..., 0] + K[..., 0, 1] * norm[..., 1] + K[..., 0, 2],
+                           K[..., 1, 1] * norm[..., 1] + K[..., 1, 2]], -1)  # (B, V, J, 2)
+    return crop_from_img(pts_img, boxes.float(), crop_size), in_front
 
 
 def inside_mask(points: Tensor, width: float | Tensor, height: float | Tensor) -> Tensor:
@@ -129,7 +136,7 @@ def compute_losses(out, batch: dict[str, Tensor], weights: LossWeights) -> dict[
     if weights.reprojection:
         joints_ref = out.joints.float() + batch["root_ref"].float()[:, None]  # (B, J, 3)
         proj, in_front = project_to_crops(joints_ref, batch["cam_from_ref"], batch["intrinsics"],
-                                          batch["boxes"], crop_size)
+                                          batch["boxes"], crop_size, batch.get("dist"))
         terms["g2d"] = joints_2d_loss(proj, batch["joints_2d_crop"], w2d * in_front)
         target_p2d = out.joints_2d.detach() if weights.p2d_detach else out.joints_2d
         wp = view_mask[..., None] * in_front
