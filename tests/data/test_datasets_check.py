@@ -64,3 +64,20 @@ def test_check_mvhand_and_tars(tmp_path, capsys):
 def test_check_missing_root(tmp_path, capsys):
     rc = main(["datasets", "check", str(tmp_path / "nope"), "--format", "mvhand"])
     assert rc == 1 and "dataset folder not found" in capsys.readouterr().out
+
+
+def test_check_decode_finds_corrupt_jpeg(tmp_path, capsys):
+    root = tmp_path / "mvh"
+    write_mvhand(root)
+    assert main(["datasets", "check", str(root), "--format", "mvhand", "--decode", "--split", "val"]) == 0
+    capsys.readouterr()
+    # complete markers, garbage inside: only a full decode notices
+    from handmvnet.data import build_dataset
+
+    ds = build_dataset("mvhand", root, "val")
+    bad = ds.sample_files(0)[1]
+    bad.write_bytes(b"\xff\xd8" + b"\x00" * 500 + b"\xff\xd9")
+    assert main(["datasets", "check", str(root), "--format", "mvhand", "--split", "val"]) == 0
+    capsys.readouterr()
+    assert main(["datasets", "check", str(root), "--format", "mvhand", "--split", "val", "--decode"]) == 1
+    assert f"{bad}: corrupt image" in capsys.readouterr().out
