@@ -281,8 +281,9 @@ def run_eval(checkpoint: str | Path, data: str | Path, format: str = "native", s
 
     resolve_thresholds(protocol)
     model = load_model(checkpoint)
+    options = {"mano_dir": mano_dir} if format == "dexycb" and mano_dir else None  # GT vertices from MANO
     ds = build_eval_dataset(data, format, split, view_list, int(model.config.input_size),
-                            int(model.heatmap_size))
+                            int(model.heatmap_size), options)
     if limit is not None:
         ds = torch.utils.data.Subset(ds, list(range(min(limit, len(ds)))))
     if len(ds) == 0:

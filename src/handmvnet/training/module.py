@@ -91,6 +91,8 @@ class HandMvNetModule(pl.LightningModule):
         )
         #: the latest (batch, output) of sample 0, detached on the CPU, for the picture callback
         self.last_visual: dict[str, dict[str, Tensor]] = {}
+        self._running: dict[str, float] = {}
+        self._running_n = 0
 
     # -- forward ------------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]):
@@ -116,10 +118,17 @@ class HandMvNetModule(pl.LightningModule):
                 continue
             self.log(f"{stage}/{k}", v.detach(), on_step=on_step, on_epoch=True, batch_size=bs,
                      sync_dist=not on_step)
-        self.log(f"{stage}/loss", terms["loss"].detach(), prog_bar=True, on_step=on_step, on_epoch=True,
+        self.log(f"{stage}/loss", terms["loss"].detach(), prog_bar=not on_step, on_step=on_step,
+                 on_epoch=True, batch_size=bs, sync_dist=not on_step)
+        self.log(f"{stage}/mpjpe", terms["mpjpe"], prog_bar=not on_step, on_step=on_step, on_epoch=True,
                  batch_size=bs, sync_dist=not on_step)
-        self.log(f"{stage}/mpjpe", terms["mpjpe"], prog_bar=True, on_step=on_step, on_epoch=True,
-                 batch_size=bs, sync_dist=not on_step)
+        if on_step:  # the progress bar shows running means of loss and MPJPE (the last ~50 steps)
+            self._running_n += 1
+            a = max(0.02, 1.0 / self._running_n)
+            for k in ("loss", "mpjpe"):
+                v = float(terms[k].detach())
+                self._running[k] = (1 - a) * self._running.get(k, v) + a * v
+                self.log(k, self._running[k], prog_bar=True, logger=False, on_step=True, on_epoch=False)
         self._keep_visual(stage, batch, out)
         return terms
 
