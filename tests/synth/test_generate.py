@@ -187,3 +187,25 @@ def test_rig_file_with_distortion(tmp_path):
     for v in range(4):
         uv = cv_project(s["joints_world"], s["intrinsics"][v], s["dist"][v], s["cam_from_world"][v])
         np.testing.assert_allclose(s["joints_2d"][v], uv, atol=1e-3)
+
+
+def test_user_backgrounds(tmp_path):
+    bg = tmp_path / "bg"
+    bg.mkdir()
+    for k, colour in enumerate([(0, 0, 255), (0, 255, 0)]):
+        cv2.imwrite(str(bg / f"b{k}.png"), np.full((50, 70, 3), colour, np.uint8))
+    cfg = SynthConfig(rig="ho3d", image_size=SIZE, seed=1, backgrounds=str(bg), image_format="png",
+                      table_probability=0.0)
+    generate_dataset(cfg, tmp_path / "ds", 2, progress=False)
+    pure = 0
+    for i in range(2):
+        s = read_sample(tmp_path / "ds", i)
+        for img in s["images"]:
+            corner = img[:4, :4].reshape(-1, 3).mean(0)
+            # a user background shows as a (noisy, white-balanced) pure green or blue corner
+            pure += int(corner[0] < 40 and max(corner[1], corner[2]) > 120)
+    assert pure > 0
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no .jpg/.png"):
+        generate_dataset(SynthConfig(rig="ho3d", backgrounds=str(tmp_path / "empty")), tmp_path / "x", 1,
+                         progress=False)
