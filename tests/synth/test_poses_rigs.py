@@ -38,9 +38,14 @@ def test_sampled_angles_within_limits():
     assert flex_pip.min() < 0.2 and flex_pip.max() > 1.4
 
 
-def test_flexion_curls_towards_the_palm(model):
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_flexion_curls_towards_the_palm(side):
+    model = load_hand_model("open", side=side)
     rest = model.rest_joints.double().numpy()
-    axes = P.anatomical_axes(rest)
+    axes = P.anatomical_axes(rest, side)
+    # the palm normal points to the palm side: the thumb's metacarpal lies palmar of the finger MCPs
+    mcp_plane = rest[[5, 9, 13, 17]].mean(0)
+    assert (rest[2] - mcp_plane) @ axes["palm_normal"] > 0.005
     flexed = P.angles_to_rotations({k: (0.8, 0.0, 0.0) for k in range(1, 13)}, axes)
     out = model(torch.from_numpy(flexed[None]).to(model.rest_joints.dtype))
     tips = out.joints[0].double().numpy()[list(TIPS[1:])]
