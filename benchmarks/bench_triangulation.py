@@ -37,13 +37,19 @@ def ring_rig(views: int, rng: np.random.Generator) -> CameraRig:
     return CameraRig(cams)
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    times, out = [], None
+def timed(fn, repeats: int) -> tuple[float, float, object]:
+    """Median wall time and median process CPU time (s) over ``repeats`` calls, and the last result.
+
+    The CPU time (all of this process's threads together) is printed too because other jobs may share
+    the machine: wall time then grows with the load while this process's own CPU time grows less.
+    """
+    walls, cpus, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus), out
 
 
 def main() -> None:
@@ -69,23 +75,21 @@ def main() -> None:
     und = undistort_points(uv.movedim(0, 1), K, dist)  # (B, V, 21, 2)
     proj = rig.projection_matrices()
 
-    def err_mm(x: torch.Tensor) -> str:
-        e = (x - joints).norm(dim=-1) * 1000
-        return f"mean error {e.mean():.3f} mm"
+    def row(label: str, fn, repeats: int, note: str = "") -> None:
+        wall, cpu, x = timed(fn, repeats)
+        err = (x.double() - joints).norm(dim=-1) * 1000
+        print(f"{label:<44} wall {wall:7.3f} s  cpu {cpu:7.3f} s  mean error {err.mean():.3f} mm{note}")
 
-    t, x = timed(lambda: triangulate(und, proj), args.repeats)
-    print(f"DLT, undistorted points (triangulate):        {t:.3f} s   {err_mm(x)}")
-    t, x = timed(lambda: rig.triangulate(uv), args.repeats)
-    print(f"DLT with distortion (CameraRig.triangulate): {t:.3f} s   {err_mm(x)}   <- target < 1 s")
+    row("DLT on undistorted points (triangulate)", lambda: triangulate(und, proj), args.repeats)
+    row("DLT with distortion (CameraRig.triangulate)", lambda: rig.triangulate(uv), args.repeats,
+        "   <- target < 1 s")
     uv32 = uv.float()
-    t, x = timed(lambda: rig.triangulate(uv32), args.repeats)
-    print(f"  same, float32 input:                       {t:.3f} s   {err_mm(x.double())}")
+    row("  same, float32 input", lambda: rig.triangulate(uv32), args.repeats)
     reps = max(1, args.repeats // 2)
-    t, x = timed(lambda: rig.triangulate(uv, method="ransac"), reps)
     pairs = args.views * (args.views - 1) // 2
-    print(f"RANSAC ({pairs} view pairs) + DLT:               {t:.3f} s   {err_mm(x)}")
-    t, x = timed(lambda: rig.triangulate(uv, refine=True), reps)
-    print(f"DLT + LM refinement (10 steps):              {t:.3f} s   {err_mm(x)}")
+    row(f"RANSAC ({pairs} view pairs) + DLT", lambda: rig.triangulate(uv, method="ransac"), reps)
+    row("DLT + LM refinement (5 steps)", lambda: rig.triangulate(uv, refine=True), reps)
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

@@ -140,6 +140,28 @@ def _normal_matrices(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
     return (coef @ basis).unflatten(-1, (4, 4))  # (..., N, 4, 4)
 
 
+def _two_view_points(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
+    """Cheap hypotheses for RANSAC: inhomogeneous least squares (X₄ = 1) of the DLT system.
+
+    Minimises [X, 1] M [X, 1]ᵀ for the normal matrix M, i.e. solves M₃₃ X = −m (3×3, Cramer's rule,
+    elementwise: much cheaper than an eigen solve per pair and exact for noise-free points). NaN where
+    a view is missing or the system is degenerate. pts (..., 2, N, 2), proj (..., 2, 3, 4), w (..., 2, N).
+    """
+    enough = (w > 0).all(-2)  # (..., N)
+    pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
+    m = _normal_matrices(pts, proj, w)  # (..., N, 4, 4)
+    m = m / m.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None].clamp_min(torch.finfo(m.dtype).tiny)
+    a, b, c, d, e, f = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2], m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
+    r0, r1, r2 = -m[..., 0, 3], -m[..., 1, 3], -m[..., 2, 3]
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d  # cofactors of the symmetric 3x3 block
+    cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * ca + b * cb + c * cc
+    x = torch.stack([ca * r0 + cb * r1 + cc * r2, cb * r0 + cd * r1 + ce * r2,
+                     cc * r0 + ce * r1 + cf * r2], -1) / det[..., None]
+    ok = enough & torch.isfinite(x).all(-1) & (det.abs() > 1e-300)
+    return torch.where(ok[..., None], x, torch.full_like(x, float("nan")))
+
+
 def _project_homogeneous(proj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     """Pixels (..., N, 2) and depths (..., N) of points (..., N, 3) under proj (..., 3, 4)."""
     h = points @ proj[..., :3].transpose(-1, -2) + proj[..., None, :, 3]  # (..., N, 3)
@@ -189,7 +211,7 @@ def _ransac(pts: Tensor, proj: Tensor, w: Tensor, threshold: float) -> tuple[Ten
     pair_pts = pts[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N, 2)
     pair_proj = proj[(slice(None),) * nd + (pairs,)]  # (..., P, 2, 3, 4)
     pair_w = w[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N)
-    hyp = _dlt(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
+    hyp = _two_view_points(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
     pix, depth = _project_homogeneous(proj[..., None, :, :, :], hyp[..., :, None, :, :])  # (..., P, V, N, ·)
     err = (pix - pts[..., None, :, :, :]).norm(dim=-1)  # (..., P, V, N)
     valid = w[..., None, :, :] > 0
@@ -216,7 +238,7 @@ def reprojection_error(points_world: Tensor, points_2d: Tensor, K: Tensor, dist:
 
 
 def refine_points(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tensor | None,
-                  cam_from_world: Tensor, weights: Tensor | None = None, iterations: int = 10) -> Tensor:
+                  cam_from_world: Tensor, weights: Tensor | None = None, iterations: int = 5) -> Tensor:
     """Levenberg–Marquardt refinement of 3D points on the (distorted) reprojection error.
 
     Minimises Σ_views w² ‖project(X) − x‖² per point, with the full distortion model and an analytic
@@ -275,7 +297,7 @@ def refine_points(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tens
 
 def triangulate_cameras(points_2d: Tensor, K: Tensor, dist: Tensor | None, cam_from_world: Tensor,
                         weights: Tensor | None = None, method: str = "dlt", refine: bool = False,
-                        threshold: float = 10.0, refine_iterations: int = 10) -> Tensor:
+                        threshold: float = 10.0, refine_iterations: int = 5) -> Tensor:
     """Triangulate distorted pixel points seen by calibrated cameras (what ``CameraRig.triangulate`` does).
 
     The points are undistorted (:func:`~handmvnet.geometry.projection.undistort_points`, pixels), then
