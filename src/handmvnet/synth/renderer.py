@@ -26,6 +26,7 @@ created) chooses how many threads it rasterises with.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -74,14 +75,12 @@ uniform vec3 u_color2;
 uniform float u_spec;
 uniform float u_shininess;
 uniform float u_spec_var;
-uniform int u_pattern;
 uniform float u_tex_scale;
 uniform float u_tex_strength;
 uniform float u_wrap;
 uniform float u_object_id;
 uniform vec3 u_seed;
 uniform sampler3D u_noise;
-uniform int u_detail;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_depth;
 
@@ -95,26 +94,28 @@ float fbm3(vec3 x) {
             + vnoise(x * 4.12 + vec3(5.1, 2.3, 7.7))) / 7.0;
 }
 void main() {
-    // branches below depend on uniforms only, so llvmpipe runs just the taken side
+    // PATTERN, DETAIL and SPECULAR are #defines: one program per material kind, because llvmpipe
+    // evaluates both sides of a branch (masked), so every optional noise fetch would cost every pixel
     vec3 p = v_obj * u_tex_scale + u_seed;
     float t = 0.0;
-    if (u_pattern == 0) {
-        t = u_detail > 0 ? fbm2(p) : vnoise(p);
-    } else if (u_pattern == 1) {
-        vec3 c = floor(p);
-        t = mod(c.x + c.y + c.z, 2.0);
-    } else if (u_pattern == 2) {
-        t = step(0.5, fract(p.x + 0.3 * vnoise(p * 0.5)));
-    } else if (u_pattern == 3) {
-        t = fract(length(p.xy) * 1.5 + 2.0 * vnoise(p * 0.7));
-    }
+#if PATTERN == 0
+    t = DETAIL > 0 ? fbm2(p) : vnoise(p);
+#elif PATTERN == 1
+    vec3 c = floor(p);
+    t = mod(c.x + c.y + c.z, 2.0);
+#elif PATTERN == 2
+    t = step(0.5, fract(p.x + 0.3 * vnoise(p * 0.5)));
+#elif PATTERN == 3
+    t = fract(length(p.xy) * 1.5 + 2.0 * vnoise(p * 0.7));
+#endif
     vec3 albedo = mix(u_color, u_color2, t);
     float spec_k = u_spec;
-    if (u_detail > 0) {  // fine grain; the same noise varies the specular strength (oily / dry skin)
-        float g = vnoise(p * 6.0 + vec3(5.0));
-        albedo *= 1.0 + u_tex_strength * (g - 0.5);
-        spec_k *= 1.0 - u_spec_var + 2.0 * u_spec_var * g;
-    }
+#if DETAIL
+    // fine grain; the same noise varies the specular strength (oily / dry skin)
+    float g = vnoise(p * 6.0 + vec3(5.0));
+    albedo *= 1.0 + u_tex_strength * (g - 0.5);
+    spec_k *= 1.0 - u_spec_var + 2.0 * u_spec_var * g;
+#endif
     vec3 n = normalize(v_normal);
     vec3 view = normalize(u_cam_pos - v_world);
     if (dot(n, view) < 0.0) n = -n;  // two-sided: open meshes and back faces are shaded too
@@ -123,13 +124,13 @@ void main() {
         float ndl = dot(n, -u_light_dir[k]);
         diffuse += u_light_col[k] * max((ndl + u_wrap) / (1.0 + u_wrap), 0.0);  // wrap: soft skin falloff
     }
-    // Blinn-Phong highlight of the key light (light 0) only: the fill lights' are too faint to matter
     vec3 lit = albedo * diffuse;
-    if (u_spec > 0.0) {
-        vec3 l0 = -u_light_dir[0];
-        float spec = pow(max(dot(n, normalize(l0 + view)), 0.0), u_shininess) * step(0.0, dot(n, l0));
-        lit += u_light_col[0] * (spec_k * spec);
-    }
+#if SPECULAR
+    // Blinn-Phong highlight of the key light (light 0) only: the fill lights' are too faint to matter
+    vec3 l0 = -u_light_dir[0];
+    float spec = pow(max(dot(n, normalize(l0 + view)), 0.0), u_shininess) * step(0.0, dot(n, l0));
+    lit += u_light_col[0] * (spec_k * spec);
+#endif
     f_color = vec4(sqrt(clamp(lit, 0.0, 1.0)), u_object_id / 255.0);  // display gamma ~2
     f_depth = v_z;
 }
@@ -306,13 +307,12 @@ class Renderer:
 
         kwargs = {"backend": backend} if backend else {}
         self.ctx = moderngl.create_standalone_context(**kwargs)
-        self.prog = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self._programs: dict[tuple[int, int, int], Any] = {}
         noise = np.random.default_rng(0).random((32, 32, 32), dtype=np.float32)  # fixed: part of the shader
         self.noise = self.ctx.texture3d((32, 32, 32), 1, noise.tobytes(), dtype="f4")
         self.noise.repeat_x = self.noise.repeat_y = self.noise.repeat_z = True
         self.noise.filter = (moderngl.LINEAR, moderngl.LINEAR)
         self.noise.use(location=0)
-        self.prog["u_noise"].value = 0
         self.near, self.far = near, far
         self._fbos: dict[tuple[int, int], tuple] = {}
         self._warps: dict[bytes, DistortionWarp] = {}
@@ -342,6 +342,19 @@ class Renderer:
             self._warps[key] = DistortionWarp(K, dist, size)
         return self._warps[key]
 
+    def program(self, m: Material) -> Any:
+        """The shader program specialised for a material's pattern, detail and specular (compiled once)."""
+        key = (PATTERNS[m.pattern], int(m.detail), int(m.specular > 0))
+        if key not in self._programs:
+            head, rest = _FRAGMENT_SHADER.split("\n", 2)[1:]
+            defines = f"#define PATTERN {key[0]}\n#define DETAIL {key[1]}\n#define SPECULAR {key[2]}\n"
+            source = head + "\n" + defines + rest  # the defines go right after #version
+            prog = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=source)
+            if "u_noise" in prog:
+                prog["u_noise"].value = 0
+            self._programs[key] = prog
+        return self._programs[key]
+
     def upload(self, objects: list[MeshObject]) -> list:
         """Upload meshes once for rendering them from several cameras; release with :meth:`release`."""
         uploaded = []
@@ -353,8 +366,10 @@ class Renderer:
             data = np.concatenate([v, np.asarray(n, np.float32), np.asarray(o, np.float32)], 1)
             vbo = self.ctx.buffer(np.ascontiguousarray(data, dtype=np.float32).tobytes())
             ibo = self.ctx.buffer(np.ascontiguousarray(f).tobytes())
-            vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_obj")],
-                                        index_buffer=ibo, index_element_size=4)
+            prog = self.program(obj.material)
+            names = [n for n in ("in_pos", "in_normal", "in_obj") if n in prog]  # unused ones compile away
+            layout = " ".join("3f" if n in prog else "12x" for n in ("in_pos", "in_normal", "in_obj"))
+            vao = self.ctx.vertex_array(prog, [(vbo, layout, *names)], index_buffer=ibo, index_element_size=4)
             uploaded.append((obj, vao, vbo, ibo))
         return uploaded
 
@@ -367,31 +382,36 @@ class Renderer:
             ibo.release()
 
     # -- drawing ---------------------------------------------------------------------------------------
-    def _set_lighting(self, lighting: Lighting) -> None:
+    @staticmethod
+    def _uniforms(prog: Any, values: dict[str, Any]) -> None:
+        """Set uniforms; those a specialised program compiled away are skipped."""
+        for name, value in values.items():
+            if name in prog:
+                if isinstance(value, bytes):
+                    prog[name].write(value)
+                else:
+                    prog[name].value = value
+
+    @staticmethod
+    def _lighting_uniforms(lighting: Lighting) -> dict[str, Any]:
         dirs = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (MAX_LIGHTS, 1))
         cols = np.zeros((MAX_LIGHTS, 3), np.float32)
         d = np.asarray(lighting.directions, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
         c = np.asarray(lighting.colors, np.float32).reshape(-1, 3)[:MAX_LIGHTS]
         d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
         dirs[: len(d)], cols[: len(c)] = d, c
-        self.prog["u_light_dir"].write(dirs.tobytes())
-        self.prog["u_light_col"].write(cols.tobytes())
-        self.prog["u_ambient"].value = tuple(float(x) for x in lighting.ambient)
+        return {"u_light_dir": dirs.tobytes(), "u_light_col": cols.tobytes(),
+                "u_ambient": tuple(float(x) for x in lighting.ambient)}
 
-    def _set_material(self, m: Material, object_id: int) -> None:
-        p = self.prog
-        p["u_color"].value = tuple(float(x) for x in m.color)
-        p["u_color2"].value = tuple(float(x) for x in m.color2)
-        p["u_pattern"].value = PATTERNS[m.pattern]
-        p["u_tex_scale"].value = float(m.tex_scale)
-        p["u_tex_strength"].value = float(m.tex_strength)
-        p["u_spec"].value = float(m.specular)
-        p["u_shininess"].value = float(m.shininess)
-        p["u_spec_var"].value = float(m.specular_variation)
-        p["u_wrap"].value = float(m.wrap)
-        p["u_seed"].value = tuple(float(x) for x in m.seed)
-        p["u_object_id"].value = float(object_id)
-        p["u_detail"].value = int(m.detail)
+    @staticmethod
+    def _material_uniforms(m: Material, object_id: int) -> dict[str, Any]:
+        return {
+            "u_color": tuple(float(x) for x in m.color), "u_color2": tuple(float(x) for x in m.color2),
+            "u_tex_scale": float(m.tex_scale), "u_tex_strength": float(m.tex_strength),
+            "u_spec": float(m.specular), "u_shininess": float(m.shininess),
+            "u_spec_var": float(m.specular_variation), "u_wrap": float(m.wrap),
+            "u_seed": tuple(float(x) for x in m.seed), "u_object_id": float(object_id),
+        }
 
     def render_pinhole(self, uploaded: list, K: np.ndarray, cam_from_world: np.ndarray,
                        size: tuple[int, int], lighting: Lighting) -> RenderOutput:
@@ -411,13 +431,14 @@ class Renderer:
         self.ctx.disable(moderngl.CULL_FACE)
         proj = projection_matrix(np.asarray(K, np.float64), w, h, self.near, self.far)
         cfw = np.asarray(cam_from_world, np.float64)
-        self.prog["u_proj"].write(proj.T.astype(np.float32).tobytes())  # GL wants column-major
-        self.prog["u_cam_from_world"].write(cfw.T.astype(np.float32).tobytes())
-        cam_pos = -cfw[:3, :3].T @ cfw[:3, 3]
-        self.prog["u_cam_pos"].value = tuple(float(x) for x in cam_pos)
-        self._set_lighting(lighting)
+        shared = {
+            "u_proj": proj.T.astype(np.float32).tobytes(),  # GL wants column-major
+            "u_cam_from_world": cfw.T.astype(np.float32).tobytes(),
+            "u_cam_pos": tuple(float(x) for x in -cfw[:3, :3].T @ cfw[:3, 3]),
+            **self._lighting_uniforms(lighting),
+        }
         for obj, vao, _, _ in uploaded:
-            self._set_material(obj.material, obj.object_id)
+            self._uniforms(vao.program, {**shared, **self._material_uniforms(obj.material, obj.object_id)})
             vao.render(moderngl.TRIANGLES)
         rgba = np.frombuffer(fbo.read(components=4, attachment=0), np.uint8).reshape(h, w, 4)
         depth = np.frombuffer(fbo.read(components=1, attachment=1, dtype="f4"), np.float32).reshape(h, w)
@@ -442,5 +463,7 @@ class Renderer:
                 t.release()
         self._fbos.clear()
         self.noise.release()
-        self.prog.release()
+        for prog in self._programs.values():
+            prog.release()
+        self._programs.clear()
         self.ctx.release()
