@@ -38,6 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-channels-last", action="store_true", help="keep NCHW memory format")
     p.add_argument("--no-fuse", action="store_true", help="do not fold BatchNorm into the convolutions")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile backbone, head and sampler with TorchInductor (slow first pass, not timed)",
+    )
     p.add_argument("--json", type=Path, help="also write the results as JSON here")
 
 
@@ -98,7 +103,12 @@ def run(args: argparse.Namespace) -> int:
     inputs = example_inputs(model, args.views, args.batch)
     flops = count_flops(model, inputs)
     model = prepare_for_inference(
-        model, device=device, dtype=dtype, channels_last=not args.no_channels_last, fuse=not args.no_fuse
+        model,
+        device=device,
+        dtype=dtype,
+        channels_last=not args.no_channels_last,
+        fuse=not args.no_fuse,
+        compile=args.compile,
     )
     inputs = {k: (v.to(device, dtype) if k == "images" else v.to(device)) for k, v in inputs.items()}
 
@@ -106,6 +116,9 @@ def run(args: argparse.Namespace) -> int:
         with torch.inference_mode():
             model(**inputs)
 
+    t0 = time.perf_counter()
+    forward()  # first pass: compilation when --compile
+    first = time.perf_counter() - t0
     times = _time(forward, args.iters, args.warmup, device)
     med = statistics.median(times)
     mm = matmul_gflops(args.matmul_size, dtype, device)
@@ -119,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
         "threads": args.threads,
         "channels_last": not args.no_channels_last,
         "fused_bn": not args.no_fuse,
+        "compiled": args.compile,
+        "first_forward_s": first,
         "iters": args.iters,
         "warmup": args.warmup,
         "forward_ms_median": med * 1e3,

@@ -1,6 +1,8 @@
 """Inference preparation: BatchNorm folded into the preceding convolutions, channels-last memory,
-device and dtype. The prepared model computes the same function as the eval-mode original (up to
-rounding) but can no longer be trained.
+device and dtype, and optionally the convolutional parts compiled with TorchInductor (with weight
+freezing, so convolutions are pre-packed and fused with their ReLU / residual add). The prepared model
+computes the same function as the eval-mode original (up to rounding) but can no longer be trained
+or saved as a handmvnet checkpoint (its BN layers are gone).
 """
 
 from __future__ import annotations
@@ -47,18 +49,49 @@ def fuse_batchnorm(model: nn.Module) -> int:
     return count
 
 
+class CompiledModule(nn.Module):
+    """``torch.compile`` of ``module`` (inference only), compiled on first call with weight freezing.
+
+    Keeps the wrapped module's ``channels`` / ``reductions`` / ``levels`` / ``out_channels``
+    attributes, so it can stand in for a backbone or sampler. Each new input shape compiles once more.
+    """
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.inner = module
+        for attr in ("channels", "reductions", "levels", "out_channels"):
+            if hasattr(module, attr):
+                setattr(self, attr, getattr(module, attr))
+        self._compiled = torch.compile(module, dynamic=False)
+
+    def forward(self, *args, **kwargs):
+        import torch._inductor.config as inductor_config
+
+        with inductor_config.patch(freezing=True):
+            return self._compiled(*args, **kwargs)
+
+
 def prepare_for_inference(
     model: nn.Module,
     device: str | torch.device = "cpu",
     dtype: torch.dtype = torch.float32,
     channels_last: bool = True,
     fuse: bool = True,
+    compile: bool = False,
 ) -> nn.Module:
-    """Eval mode, BN folded (``fuse``), moved to ``device`` / ``dtype``, channels-last 4-D weights."""
+    """Eval mode, BN folded (``fuse``), moved to ``device`` / ``dtype``, channels-last 4-D weights.
+
+    With ``compile`` the backbone, 2D head and point sampler are compiled (TorchInductor with
+    freezing: convolutions fused with their ReLU / residual add); the first forward pass then takes
+    tens of seconds.
+    """
     model = model.eval()
     if fuse:
         fuse_batchnorm(model)
     model = model.to(device=device, dtype=dtype)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
+    if compile:
+        for name in ("backbone", "head", "sampler"):
+            setattr(model, name, CompiledModule(getattr(model, name)))
     return model
