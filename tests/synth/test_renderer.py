@@ -133,3 +133,10 @@ def test_vertex_normals_point_outwards():
     n = vertex_normals(s.vertices, s.faces)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-9)
     assert (np.sum(n * s.vertices, axis=1) > 0.95).all()
+
+
+def test_missing_backend_is_one_clear_error():
+    from handmvnet.errors import HandMvNetError
+
+    with pytest.raises(HandMvNetError, match="OpenGL"):
+        Renderer(backend="no-such-backend")

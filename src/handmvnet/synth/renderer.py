@@ -31,6 +31,13 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..errors import HandMvNetError
+
+
+class RenderError(HandMvNetError, RuntimeError):
+    """No usable OpenGL context (missing EGL / driver)."""
+
+
 #: Object ids written to the ``ids`` target.
 BACKGROUND_ID, HAND_ID, OCCLUDER_ID, BACKDROP_ID = 0, 1, 2, 3
 
@@ -306,7 +313,13 @@ class Renderer:
         import moderngl
 
         kwargs = {"backend": backend} if backend else {}
-        self.ctx = moderngl.create_standalone_context(**kwargs)
+        try:
+            self.ctx = moderngl.create_standalone_context(require=330, **kwargs)
+        except Exception as e:  # no EGL / driver: a one-line error instead of a traceback
+            which = backend or "default"
+            raise RenderError(f"cannot create a headless OpenGL 3.3 context ({which} backend): {e}; "
+                              "install Mesa's EGL (e.g. apt install libegl1 libgl1-mesa-dri) or a GPU driver"
+                              ) from None
         self._programs: dict[tuple[int, int, int], Any] = {}
         noise = np.random.default_rng(0).random((32, 32, 32), dtype=np.float32)  # fixed: part of the shader
         self.noise = self.ctx.texture3d((32, 32, 32), 1, noise.tobytes(), dtype="f4")
