@@ -199,7 +199,9 @@ class HandMvNet(nn.Module):
                 wrist_img = wrist_img.roll(-ref, dims=1)
         k_ref = None if intrinsics is None else intrinsics.float().roll(-ref, dims=1)
         if self.root_branch is not None:
-            position = wrist_position_features(wrist_img, boxes.float().roll(-ref, dims=1), k_ref)
+            # one unit per mode: the w/o-camera model never sees intrinsics, even when they are given
+            k_pos = k_ref if self.config.use_camera else None
+            position = wrist_position_features(wrist_img, boxes.float().roll(-ref, dims=1), k_pos)
             out.root_branch = self.root_branch(tokens[:, :, 0], position, mask).float()
             out.root = out.root_branch
         if self.config.root.triangulate and cam_from_world is not None and intrinsics is not None:
