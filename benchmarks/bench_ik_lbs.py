@@ -2,8 +2,9 @@
 
 Usage: python benchmarks/bench_ik_lbs.py [--threads 2] [--repeats 7] [--batches 256 1024 4096]
 
-Prints the median wall time of ``joints_to_mesh`` (float32, no autograd) per batch, the time per hand
-and the time split into IK and LBS, for the open template and for a 778-vertex MANO-shaped model
+Prints, per batch, the median (and best) wall time of ``joints_to_mesh`` (float32, no autograd), split into IK
+and LBS, the time per hand and the process CPU time (summed over threads; less sensitive to other
+processes competing for the cores), for the open template and for a 778-vertex MANO-shaped model
 (:mod:`handmvnet.handmodel.synthetic`, same code path as a real MANO file: betas fit, pose blend
 shapes, vertex fingertips). Targets for 1,024 hands: < 50 ms (open), < 100 ms (MANO-sized).
 """
@@ -33,20 +34,25 @@ def _hands(model, n: int) -> torch.Tensor:
         return model(axis_angle_to_matrix(aa), torch.randn(n, 3, generator=g) * 0.1, bone_scale=scale).joints
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _median_ms(fn, repeats: int) -> tuple[float, float, float]:
+    """Median wall time, median process CPU time (all threads) and best wall time of ``fn``, in ms.
+    The CPU time and the best time are less sensitive to other processes competing for the cores."""
     fn()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1000 * times[len(times) // 2]
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    wall.sort()
+    cpu.sort()
+    return 1000 * wall[len(wall) // 2], 1000 * cpu[len(cpu) // 2], 1000 * wall[0]
 
 
 def bench(name: str, model, batches: list[int], repeats: int) -> None:
     print(f"\n{name}: {model.num_vertices} vertices, {model.faces.shape[0]} faces")
-    print(f"{'batch':>6} {'IK+LBS ms':>10} {'IK ms':>8} {'LBS ms':>8} {'us/hand':>8}")
+    print(f"{'batch':>6} {'IK+LBS ms':>10} {'best ms':>8} {'IK ms':>8} {'LBS ms':>8} {'us/hand':>8} "
+          f"{'CPU ms':>8}")
     for n in batches:
         joints = _hands(model, n)
         with torch.no_grad():
@@ -60,7 +66,8 @@ def bench(name: str, model, batches: list[int], repeats: int) -> None:
                 return model(r.rotations, r.translation, betas=r.betas, rest_joints=r.rest_joints)
 
             t_all = _median_ms(full, repeats)
-        print(f"{n:>6} {t_all:>10.1f} {t_ik:>8.1f} {t_lbs:>8.1f} {1000 * t_all / n:>8.1f}")
+        print(f"{n:>6} {t_all[0]:>10.1f} {t_all[2]:>8.1f} {t_ik[0]:>8.1f} {t_lbs[0]:>8.1f} "
+              f"{1000 * t_all[0] / n:>8.1f} {t_all[1]:>8.1f}")
 
 
 def main() -> None:

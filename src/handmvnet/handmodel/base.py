@@ -112,10 +112,14 @@ class HandModel(nn.Module):
             rest, shape = j_model.expand(B, NUM_JOINTS, 3), None
         world, joints = lbs.forward_kinematics(rotations, rest)
         T = lbs.bone_transforms(world, joints, j_model, shape)  # (B, 16, 3, 4)
+        if translation is not None:  # weights sum to 1: translating every bone translates the skin
+            t = translation.to(dtype)
+            T = torch.cat([T[..., :3], T[..., 3:] + t[:, None, :, None]], -1)
+            joints = joints + t[:, None, :]
         offsets = self.pose_offsets(rotations)
         weights = self.skin_weights.to(dtype)
         if offsets is None and v_rest.shape[0] == 1:
-            verts = lbs.blend_grouped(self._skin_groups(dtype), T, self.num_vertices)
+            verts = lbs.blend_fixed(self._skin_points(dtype), T)
         else:
             v = v_rest.expand(B, -1, 3)
             if offsets is not None:
@@ -127,25 +131,19 @@ class HandModel(nn.Module):
 
             joints = joints.clone()
             joints[:, list(TIPS)] = verts[:, tips]
-        if translation is not None:
-            t = translation.to(dtype)[:, None, :]
-            verts, joints = verts + t, joints + t
         return HandOutput(verts, joints, rotations)
 
-    def _skin_groups(self, dtype: torch.dtype) -> list:
-        """Cached per-group skinning products for :func:`lbs.blend_grouped` (rebuilt if the buffers
-        change dtype, device or storage)."""
+    def _skin_points(self, dtype: torch.dtype) -> torch.Tensor:
+        """Cached ``w_vk · [v, 1]`` (N, 64) for :func:`lbs.blend_fixed` (rebuilt if the buffers change
+        dtype, device or storage)."""
         key = (dtype, self.template_vertices.device, self.template_vertices.data_ptr(),
                self.skin_weights.data_ptr())
-        cache = getattr(self, "_skin_groups_cache", None)
+        cache = getattr(self, "_skin_points_cache", None)
         if cache is not None and cache[0] == key:
             return cache[1]
         pts = lbs.skinning_points(self.template_vertices.to(dtype), self.skin_weights.to(dtype))
-        pts = pts.reshape(self.num_vertices, 16, 4)
-        groups = [(s, e, js, pts[s:e, list(js)].reshape(e - s, 4 * len(js)).contiguous())
-                  for s, e, js in lbs.skinning_groups(self.skin_weights)]
-        object.__setattr__(self, "_skin_groups_cache", (key, groups))
-        return groups
+        object.__setattr__(self, "_skin_points_cache", (key, pts))
+        return pts
 
 
 class OpenHandModel(HandModel):

@@ -121,57 +121,13 @@ def blend_fixed(points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
     """(B, N, 3) skinned vertices of a shared rest mesh.
 
     ``points`` (N, 16·4): the precomputed products ``w_vk · [v, 1]`` (see :func:`skinning_points`),
-    ``transforms`` (B, 16, 3, 4). One GEMM ``(N, 64) @ (64, 3B)`` and no (B, N, 12) intermediate.
+    ``transforms`` (B, 16, 3, 4). One GEMM ``(N, 64) @ (64, 3B)`` and no (B, N, 12) intermediate; the
+    result is a (B, N, 3) view of the (N, B, 3) product (call ``.contiguous()`` if you need one).
     """
     B = transforms.shape[0]
     t = transforms.permute(1, 3, 0, 2).reshape(64, B * 3)  # (16·4, B·3)
     out = points @ t  # (N, B*3)
     return out.reshape(-1, B, 3).permute(1, 0, 2)
-
-
-#: Joint sets that skinning groups are drawn from (palm + knuckles, then each finger chain + root).
-GROUP_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
-    (0, 1 + 3 * f, 2 + 3 * f, 3 + 3 * f) for f in range(5)
-)
-
-
-def skinning_groups(weights: torch.Tensor) -> list[tuple[int, int, tuple[int, ...]]]:
-    """Runs ``(start, end, joints)`` of consecutive vertices whose non-zero weights all lie in one of
-    :data:`GROUP_JOINTS` (else in all 16 joints). Vertices sorted by group give a handful of runs."""
-    support = (weights > 0).cpu()
-    ids = []
-    for row in support:
-        nz = set(torch.nonzero(row).flatten().tolist())
-        ids.append(next((g for g, js in enumerate(GROUP_JOINTS) if nz <= set(js)), len(GROUP_JOINTS)))
-    runs = []
-    start = 0
-    for i in range(1, len(ids) + 1):
-        if i == len(ids) or ids[i] != ids[start]:
-            g = ids[start]
-            runs.append((start, i, GROUP_JOINTS[g] if g < len(GROUP_JOINTS) else tuple(range(16))))
-            start = i
-    return runs
-
-
-def blend_grouped(groups: list[tuple[int, int, tuple[int, ...], torch.Tensor]], transforms: torch.Tensor,
-                  num_vertices: int) -> torch.Tensor:
-    """(B, N, 3) skinned vertices of a shared rest mesh, one small GEMM per vertex group.
-
-    ``groups``: ``(start, end, joints, points)`` with ``points`` (end − start, 4·len(joints)) the
-    products ``w_vk · [v, 1]`` of those vertices and joints (see :func:`skinning_points`);
-    ``transforms`` (B, 16, 3, 4). Equal to :func:`blend_fixed` when no weight falls outside its
-    group, and several times cheaper (a vertex is bound to 4–6 joints, not 16).
-    """
-    B = transforms.shape[0]
-    t = transforms.permute(1, 3, 0, 2).reshape(16, 4, B * 3)  # (16, 4, B·3)
-    if torch.is_grad_enabled() and (transforms.requires_grad or any(g[3].requires_grad for g in groups)):
-        parts = [points @ t[list(joints)].reshape(4 * len(joints), B * 3) for _, _, joints, points in groups]
-        out = torch.cat(parts, 0)  # runs are consecutive and cover 0..N
-    else:  # write each group straight into its rows
-        out = transforms.new_empty(num_vertices, B * 3)
-        for start, end, joints, points in groups:
-            torch.mm(points, t[list(joints)].reshape(4 * len(joints), B * 3), out=out[start:end])
-    return out.reshape(num_vertices, B, 3).permute(1, 0, 2)
 
 
 def skinning_points(vertices: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -186,8 +142,11 @@ def blend(vertices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tenso
     ``weights`` (N, 16), ``transforms`` (B, 16, 3, 4): ``v' = Σ_k w_vk (A_k v + t_k)``.
     """
     B = transforms.shape[0]
-    T = (weights @ transforms.reshape(B, 16, 12)).reshape(B, -1, 3, 4)  # (B, N, 3, 4)
-    return (T[..., :3] @ vertices[..., None])[..., 0] + T[..., 3]
+    M = transforms.permute(0, 2, 3, 1).reshape(B * 12, 16) @ weights.T  # (B·12, N): one GEMM
+    M = M.view(B, 3, 4, -1)
+    v = vertices.transpose(1, 2)  # (B, 3, N)
+    out = M[:, :, 3] + M[:, :, 0] * v[:, None, 0] + M[:, :, 1] * v[:, None, 1] + M[:, :, 2] * v[:, None, 2]
+    return out.transpose(1, 2)  # (B, N, 3)
 
 
 def pose_features(rotations: torch.Tensor) -> torch.Tensor:

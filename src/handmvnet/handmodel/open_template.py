@@ -355,14 +355,6 @@ def _skin_weights(verts: np.ndarray, faces: np.ndarray, tau: float = 0.0025, rou
 def _right_template() -> Template:
     verts, faces = _generate_mesh()
     weights = _skin_weights(verts, faces)
-    # Order the vertices by skinning group (palm, then each finger) so that skinning runs one small
-    # GEMM per group (see handmvnet.handmodel.lbs.blend_grouped).
-    group = np.array([next(g for g, js in enumerate(REGION_JOINTS) if set(np.nonzero(w)[0]) <= set(js))
-                      for w in weights])
-    order = np.argsort(group, kind="stable")
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(len(order))
-    verts, weights, faces = verts[order], weights[order], inverse[faces]
     return Template(verts.astype(np.float32), faces, rest_joints().astype(np.float32),
                     weights.astype(np.float32))
 
