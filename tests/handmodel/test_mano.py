@@ -204,10 +204,11 @@ def test_ik_with_betas_lands_on_the_joints(mano):
     assert ik.betas.shape == (128, 10) and torch.isfinite(ik.betas).all()
     out = joints_to_mesh(mano, joints)
     err = (out.joints - joints).norm(dim=-1)
-    skeleton = [j for j in range(21) if j not in TIPS]
-    assert err[:, skeleton].max() < 1e-6  # the 16 kinematic joints land exactly
-    # Fingertips are vertices, moved a little by the pose blend shapes.
-    assert err[:, list(TIPS)].mean() < 1e-3 and err[:, list(TIPS)].max() < 4e-3
+    # All 21 land, the fingertip vertices too: their distal bones are reshaped from where the pose
+    # blend shapes put them (the synthetic fingertip vertices ride their last joint only, as in MANO).
+    assert err.max() < 1e-6
+    # Without that correction the tips would be off by the pose-corrective displacement.
+    assert (mano.pose_offsets(ik.rotations)[:, list(MANO_FINGERTIP_VERTS)].norm(dim=-1) > 1e-5).any()
     # The fitted shape explains the bone lengths better than the mean shape does.
     par = [0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19]
 

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
-from ..skeleton import MANO16_PARENTS, NUM_JOINTS, PARENTS
+from ..skeleton import MANO16_PARENTS, NUM_JOINTS, PARENTS, TIPS
 from . import lbs
 
 
@@ -103,11 +103,19 @@ class HandModel(nn.Module):
         dtype = rotations.dtype
         v_rest, j_model = self.shaped_rest(betas, B)
         v_rest, j_model = v_rest.to(dtype), j_model.to(dtype)
+        offsets = self.pose_offsets(rotations)  # (B, N, 3) or None
         if rest_joints is None and bone_scale is not None:
             rest_joints = self.rest_from_bone_scale(bone_scale.to(dtype), j_model)
         if rest_joints is not None:
             rest = rest_joints.to(dtype).expand(B, NUM_JOINTS, 3)
-            shape = lbs.shape_matrices(j_model, rest)
+            bound = j_model
+            if self.tips_from_vertices and offsets is not None:
+                # Reshape each distal bone from where its fingertip vertex really is (pose blend shapes
+                # move it) so that the fingertip vertices land on the wanted skeleton's tips.
+                tips = list(self.fingertip_vertices)
+                bound = j_model.expand(B, NUM_JOINTS, 3).clone()
+                bound[:, list(TIPS)] = (v_rest[:, tips] + offsets[:, tips]).expand(B, len(tips), 3)
+            shape = lbs.shape_matrices(bound, rest)
         else:
             rest, shape = j_model.expand(B, NUM_JOINTS, 3), None
         world, joints = lbs.forward_kinematics(rotations, rest)
@@ -116,7 +124,6 @@ class HandModel(nn.Module):
             t = translation.to(dtype)
             T = torch.cat([T[..., :3], T[..., 3:] + t[:, None, :, None]], -1)
             joints = joints + t[:, None, :]
-        offsets = self.pose_offsets(rotations)
         weights = self.skin_weights.to(dtype)
         if offsets is None and v_rest.shape[0] == 1:
             verts = lbs.blend_fixed(self._skin_points(dtype), T)
@@ -126,11 +133,8 @@ class HandModel(nn.Module):
                 v = v + offsets
             verts = lbs.blend(v, weights, T)
         if self.tips_from_vertices:
-            tips = list(self.fingertip_vertices)
-            from ..skeleton import TIPS
-
             joints = joints.clone()
-            joints[:, list(TIPS)] = verts[:, tips]
+            joints[:, list(TIPS)] = verts[:, list(self.fingertip_vertices)]
         return HandOutput(verts, joints, rotations)
 
     def _skin_points(self, dtype: torch.dtype) -> torch.Tensor:
