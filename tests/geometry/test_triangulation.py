@@ -283,3 +283,21 @@ def test_chunked_processing_equals_one_pass(rng, monkeypatch):
     assert chunked[1][1].shape == (5, 3, 7) and chunked[1][1].dtype == torch.bool
     chunked[0].sum().backward()
     assert torch.isfinite(uv.grad).all() and (uv.grad[1, 2, 3] == 0).all() and uv.grad.abs().sum() > 0
+
+
+def test_smallest_eigenvector_matches_numpy_including_the_fallback(rng):
+    from handmvnet.geometry.triangulation import smallest_eigenvector
+
+    null = rng.normal(size=(200, 4))
+    rows = rng.normal(size=(200, 16, 4))
+    rows -= (rows @ null[..., None]) * null[:, None] / (null * null).sum(-1)[:, None, None]
+    rows += rng.uniform(1e-6, 0.3, (200, 1, 1)) * rng.normal(size=rows.shape)  # easy to hard cases
+    m = np.swapaxes(rows, -1, -2) @ rows
+    m /= np.trace(m, axis1=-2, axis2=-1)[:, None, None]
+    m[:3] = np.diag([0.25, 0.25, 0.25, 0.25])[None] + np.diag([0, 0, 1e-9, 0])  # nearly equal eigenvalues
+    ref = np.linalg.eigh(m)[1][..., 0]
+    out = smallest_eigenvector(torch.from_numpy(m)).numpy()
+    resid = np.linalg.norm(np.einsum("bij,bj->bi", m, out) - np.linalg.eigvalsh(m)[:, :1] * out, axis=-1)
+    assert resid.max() < 1e-12
+    easy = np.abs(np.linalg.eigvalsh(m)[:, 1] - np.linalg.eigvalsh(m)[:, 0]) > 1e-6
+    assert np.abs(np.abs((out * ref).sum(-1)) - 1)[easy].max() < 1e-10

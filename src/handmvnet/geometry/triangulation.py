@@ -12,7 +12,7 @@ point had. Gradients of NaN outputs are zero, so a masked loss stays finite.
 Linear DLT (:func:`triangulate`): for each valid view the rows ``w (x P₃ − P₁)`` and ``w (y P₃ − P₂)``
 (P = the 3×4 projection matrix, P_k its rows, w the weight) are stacked into A and the homogeneous point
 is the unit vector minimising ‖A X‖, i.e. the eigenvector of the smallest eigenvalue of the 4×4 normal
-matrix AᵀA (one batched ``torch.linalg.eigh``, fast for 4×4 matrices; float64 inside, whatever the
+matrix AᵀA (batched inverse iteration, :func:`smallest_eigenvector`; float64 inside, whatever the
 input dtype). With unit
 weights this is exactly ``cv2.triangulatePoints``' solution. It works on *undistorted* pixels;
 :func:`triangulate_cameras` undistorts first.
@@ -107,12 +107,11 @@ def _dlt(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
     # Scaling by the trace changes no eigenvector but makes the matrices comparable (trace 1).
     trace = normal.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None]
     normal = normal / trace.clamp_min(torch.finfo(normal.dtype).tiny)
-    # Points without two views get a harmless matrix with distinct eigenvalues: eigh's backward
-    # divides by eigenvalue gaps, and a degenerate matrix would turn the masked gradients into NaN.
+    # Points without two views get a harmless matrix with distinct eigenvalues, so that no NaN or
+    # infinity reaches the (masked) gradients.
     spare = torch.diag(normal.new_tensor([0.4, 0.3, 0.2, 0.1]))
     normal = torch.where(enough[..., None, None], normal, spare)
-    _, vecs = torch.linalg.eigh(normal)
-    x_h = vecs[..., 0]  # (..., N, 4) eigenvector of the smallest eigenvalue
+    x_h = smallest_eigenvector(normal)  # (..., N, 4)
     x = x_h[..., :3] / x_h[..., 3:]
     return torch.where(enough[..., None], x, torch.full_like(x, float("nan")))
 
@@ -138,6 +137,55 @@ def _normal_matrices(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
     basis = basis.flatten(-2).flatten(-3, -2)  # (..., 4V, 16)
     coef = coef.movedim(-3, -2).flatten(-2)  # (..., N, 4V)
     return (coef @ basis).unflatten(-1, (4, 4))  # (..., N, 4, 4)
+
+
+def smallest_eigenvector(sym: Tensor, iterations: int = 4, shift: float = 1e-10) -> Tensor:
+    """Unit eigenvector (..., 4) of the smallest eigenvalue of symmetric PSD matrices (..., 4, 4), trace 1.
+
+    Inverse iteration from (0, 0, 0, 1) with an elementwise Cholesky factor of ``sym + shift·I``: a few
+    dozen elementwise tensor ops for the whole batch, several times faster on CPU than a batched
+    ``eigh`` of 4×4 matrices. Each step shrinks the error by (λ₁ + shift) / (λ₂ + shift); matrices
+    whose result is not an eigenvector to 1e-12 after ``iterations`` steps (close smallest eigenvalues,
+    e.g. very noisy points) are solved again by ``torch.linalg.eigh``. Differentiable; sign arbitrary.
+    """
+    n = sym.shape[-1]
+    a = [[sym[..., i, j] for j in range(n)] for i in range(n)]
+    tiny = torch.finfo(sym.dtype).tiny
+    low: list[list[Tensor]] = [[a[0][0]] * n for _ in range(n)]  # lower Cholesky factor, filled below
+    for j in range(n):
+        diag = a[j][j] + shift
+        for k in range(j):
+            diag = diag - low[j][k] * low[j][k]
+        low[j][j] = diag.clamp_min(tiny).sqrt()
+        for i in range(j + 1, n):
+            e = a[i][j]
+            for k in range(j):
+                e = e - low[i][k] * low[j][k]
+            low[i][j] = e / low[j][j]
+    v = [torch.zeros_like(a[0][0]) for _ in range(n - 1)] + [torch.ones_like(a[0][0])]
+    for _ in range(iterations):
+        y: list[Tensor] = []
+        for i in range(n):  # L y = v
+            e = v[i]
+            for k in range(i):
+                e = e - low[i][k] * y[k]
+            y.append(e / low[i][i])
+        z: list[Tensor] = list(y)
+        for i in reversed(range(n)):  # Lᵀ z = y
+            e = y[i]
+            for k in range(i + 1, n):
+                e = e - low[k][i] * z[k]
+            z[i] = e / low[i][i]
+        norm = sum(zi * zi for zi in z).sqrt()
+        v = [zi / norm for zi in z]
+    vec = torch.stack(v, -1)  # (..., 4)
+    mv = (sym @ vec[..., None])[..., 0]
+    residual = (mv - (mv * vec).sum(-1, keepdim=True) * vec).norm(dim=-1)
+    bad = ~(residual <= 1e-12)  # also catches NaN
+    if bool(bad.any()):
+        _, vecs = torch.linalg.eigh(sym[bad])
+        vec = vec.index_put((bad,), vecs[..., 0])
+    return vec
 
 
 def _two_view_points(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
