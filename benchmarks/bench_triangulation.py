@@ -4,12 +4,19 @@ Run: ``.venv/bin/python benchmarks/bench_triangulation.py [--hands 10000] [--vie
 Prints the median wall time of several runs for the linear DLT on undistorted pixels
 (``geometry.triangulation.triangulate``), the full rig path with distortion (``CameraRig.triangulate``:
 undistort + DLT), and, for information, RANSAC and LM refinement; plus the error to the true points.
+
+OpenMP's default wait policy lets idle threads spin; on a machine shared with other jobs a spinning
+thread takes the CPU its partner needs (CPU time doubles, wall time more), so this script sets
+``OMP_WAIT_POLICY=PASSIVE`` unless it is already set. Run with ``OMP_WAIT_POLICY=ACTIVE`` to compare.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
 import statistics
 import time
 
@@ -59,6 +66,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--noise", type=float, default=1.0, help="pixel noise (std)")
+    p.add_argument("--no-extras", action="store_true", help="skip the RANSAC and refinement timings")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -85,6 +93,8 @@ def main() -> None:
         "   <- target < 1 s")
     uv32 = uv.float()
     row("  same, float32 input", lambda: rig.triangulate(uv32), args.repeats)
+    if args.no_extras:
+        return
     reps = max(1, args.repeats // 2)
     pairs = args.views * (args.views - 1) // 2
     row(f"RANSAC ({pairs} view pairs) + DLT", lambda: rig.triangulate(uv, method="ransac"), reps)

@@ -13,9 +13,13 @@ Linear DLT (:func:`triangulate`): for each valid view the rows ``w (x P₃ − P
 (P = the 3×4 projection matrix, P_k its rows, w the weight) are stacked into A and the homogeneous point
 is the unit vector minimising ‖A X‖, i.e. the eigenvector of the smallest eigenvalue of the 4×4 normal
 matrix AᵀA (batched inverse iteration, :func:`smallest_eigenvector`; float64 inside, whatever the
-input dtype). With unit
-weights this is exactly ``cv2.triangulatePoints``' solution. It works on *undistorted* pixels;
-:func:`triangulate_cameras` undistorts first.
+input dtype). With unit weights this is exactly ``cv2.triangulatePoints``' solution. It works on
+*undistorted* pixels; :func:`triangulate_cameras` undistorts first.
+
+Robust and refined variants: :func:`triangulate_ransac` (all view pairs as hypotheses, inliers by a
+reprojection threshold in pixels, DLT re-fit), :func:`refine_points` (Levenberg–Marquardt on the
+distorted reprojection error). Large batches seen by shared cameras are processed in chunks of
+:data:`CHUNK_ELEMENTS` so temporaries stay in the CPU cache; results do not depend on it.
 """
 
 from __future__ import annotations
