@@ -133,3 +133,12 @@ def test_joints_3d_loss_is_l1_in_mm():
     b = torch.zeros(1, 21, 3)
     b[0, 5, 0] = 0.063  # one coordinate of one joint 63 mm off: mean over 63 numbers = 1 mm
     assert abs(float(joints_3d_loss_mm(a, b)) - 1.0) < 1e-5
+
+
+def test_recenter_ignores_a_shift_of_the_whole_hand(rng):
+    batch = _batch(rng)
+    out = Out(batch["joints_rel"] + torch.tensor([0.01, -0.02, 0.03]), batch["joints_2d_crop"].clone(),
+              batch["heatmaps"].clone())
+    assert float(compute_losses(out, batch, LossWeights())["joints_3d"]) > 10.0
+    terms = compute_losses(out, batch, LossWeights(recenter=True))
+    assert float(terms["joints_3d"]) < 1e-3 and float(terms["g2d"]) < 1e-2

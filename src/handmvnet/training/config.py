@@ -71,6 +71,9 @@ class LossConfig:
     mask_outside: bool = True
     #: drop 2D / G2D terms of joints whose ``joints_vis`` is 0
     use_visibility: bool = True
+    #: compare ``joints - joints[wrist]`` (as MPJPE_rel does) instead of the raw output in the 3D and
+    #: reprojection terms; off in the paper's recipe, where the wrist output is trained towards 0
+    recenter: bool = False
 
 
 @dataclass

@@ -95,6 +95,7 @@ class LossWeights:
     p2d_detach: bool = True
     mask_outside: bool = True
     use_visibility: bool = True
+    recenter: bool = False
 
 
 def joint_weights_2d(batch: dict[str, Tensor], crop_size: int, mask_outside: bool,
@@ -130,11 +131,12 @@ def compute_losses(out, batch: dict[str, Tensor], weights: LossWeights) -> dict[
     terms: dict[str, Tensor] = {}
     terms["heatmap"] = heatmap_loss(out.heatmaps, batch["heatmaps"], view_mask)
     terms["joints_2d"] = joints_2d_loss(out.joints_2d, batch["joints_2d_crop"], w2d)
-    terms["joints_3d"] = joints_3d_loss_mm(out.joints, batch["joints_rel"])
+    joints_rel = out.joints - out.joints[:, :1] if weights.recenter else out.joints  # (B, J, 3)
+    terms["joints_3d"] = joints_3d_loss_mm(joints_rel, batch["joints_rel"])
     total = (weights.heatmap * terms["heatmap"] + weights.joints_2d * terms["joints_2d"]
              + weights.joints_3d * terms["joints_3d"])
     if weights.reprojection:
-        joints_ref = out.joints.float() + batch["root_ref"].float()[:, None]  # (B, J, 3)
+        joints_ref = joints_rel.float() + batch["root_ref"].float()[:, None]  # (B, J, 3)
         proj, in_front = project_to_crops(joints_ref, batch["cam_from_ref"], batch["intrinsics"],
                                           batch["boxes"], crop_size, batch.get("dist"))
         terms["g2d"] = joints_2d_loss(proj, batch["joints_2d_crop"], w2d * in_front)

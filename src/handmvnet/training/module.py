@@ -87,7 +87,7 @@ class HandMvNetModule(pl.LightningModule):
             joints_3d=self.loss_cfg.joints_3d, g2d=self.loss_cfg.g2d, p2d=self.loss_cfg.p2d,
             reprojection=self.uses_camera if reproj is None else reproj,
             p2d_detach=self.loss_cfg.p2d_detach, mask_outside=self.loss_cfg.mask_outside,
-            use_visibility=self.loss_cfg.use_visibility,
+            use_visibility=self.loss_cfg.use_visibility, recenter=self.loss_cfg.recenter,
         )
         #: the latest (batch, output) of sample 0, detached on the CPU, for the picture callback
         self.last_visual: dict[str, dict[str, Tensor]] = {}
