@@ -123,14 +123,14 @@ def _newton_step(x: Tensor, y: Tensor, xd: Tensor, yd: Tensor, coeffs: tuple[Ten
     return x - (d * fx - b * fy) / det, y - (a * fy - b * fx) / det
 
 
-def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations: int = 6) -> Tensor:
+def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations: int = 5) -> Tensor:
     """Invert :func:`distort`: distorted normalized points (..., N, 2) → undistorted ones (..., N, 2).
 
     Newton's method from the distorted point: ``iterations - 1`` steps without autograd, then one
     differentiable step, whose gradient at the converged point is the exact implicit-function gradient
-    (w.r.t. the points and ``dist``). Realistic distortion converges to machine precision in 4–5 steps;
-    a point outside the region where the model is invertible (far outside the calibrated field of view)
-    gives the last step's value, like ``cv2.undistortPoints``.
+    (w.r.t. the points and ``dist``). Realistic distortion (|k1| ≤ 0.35, r ≤ 0.85) converges to machine
+    precision in 4 steps; a point outside the region where the model is invertible (far outside the
+    calibrated field of view) gives the last step's value, like ``cv2.undistortPoints``.
     """
     if dist is None:
         return points_norm_d
@@ -146,7 +146,7 @@ def undistort_normalized(points_norm_d: Tensor, dist: Tensor | None, iterations:
 
 
 def undistort_points(points_img: Tensor, K: Tensor, dist: Tensor | None, output: str = "pixels",
-                     iterations: int = 6) -> Tensor:
+                     iterations: int = 5) -> Tensor:
     """Remove lens distortion from pixel points (..., N, 2) (like ``cv2.undistortPoints``).
 
     Args:
