@@ -7,9 +7,12 @@ name: quickstart_synth
 # configs/models/cpu_tiny.yaml (ResNet18 to layer2 at stride 1, 64 px crops, 16x16 heatmaps, 3 fusion
 # layers) with wider tokens and decoder: ~0.9 M parameters. On 2 cores it trains ~4x more steps in the
 # budget than cpu_small (128 px), which matters more than width for a 15-minute run.
+# softargmax_beta 10: with the paper's MSE on heatmap *logits* (targets in [0, 1]) a temperature of 1
+# leaves the softmax nearly flat and the 2D joints collapse to the crop centre (measured: 2D L1 stuck at
+# ~7 px with beta 1, falling with beta 10).
 model: cpu_tiny
 model_overrides:
-  head: {hidden: 64}
+  head: {hidden: 64, softargmax_beta: 10.0}
   sampler: {channels: [64]}
   fusion: {heads: 4, head_dim: 32, ff_dim: 128}
   decoder: {hidden: [128, 64]}
@@ -22,7 +25,9 @@ data:
   num_workers: 1
   augment: true           # photometric only, like the reference code
   limit_val_samples: 96   # keeps each validation to a few seconds
-loss: {}                  # the paper's weights: 10 heatmap, 1 2D, 1 3D (mm), 1 G2D, 0.5 P2D
+# the paper's weights (10 heatmap, 1 2D, 1 3D in mm, 1 G2D, 0.5 P2D); 3D compared after subtracting the
+# predicted wrist (as MPJPE_rel is), so a short run does not spend its steps pinning the wrist at 0
+loss: {recenter: true}
 optim: {lr: 1.0e-3, weight_decay: 0.05}   # 10x the paper's lr: a 15-minute budget, not 100 epochs
 schedule: {milestones: [1000, 1300], gamma: 0.3, interval: step}
 trainer:
