@@ -214,9 +214,13 @@ def _two_view_points(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
     return torch.where(ok[..., None], x, torch.full_like(x, float("nan")))
 
 
-def _project_homogeneous(proj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
-    """Pixels (..., N, 2) and depths (..., N) of points (..., N, 3) under proj (..., 3, 4)."""
-    h = points @ proj[..., :3].transpose(-1, -2) + proj[..., None, :, 3]  # (..., N, 3)
+def _project_hypotheses(proj: Tensor, hyp: Tensor) -> tuple[Tensor, Tensor]:
+    """Pixels (..., P, V, N, 2) and depths (..., P, V, N) of hypotheses (..., P, N, 3) in all V views.
+
+    One einsum (a single matrix product when the cameras are shared) instead of P·V tiny products.
+    """
+    h = torch.einsum("...pnj,...vkj->...pvnk", hyp, proj[..., :3])
+    h = h + proj[..., None, :, None, :, 3]  # (..., P, V, N, 3)
     return h[..., :2] / h[..., 2:], h[..., 2]
 
 
@@ -264,7 +268,7 @@ def _ransac(pts: Tensor, proj: Tensor, w: Tensor, threshold: float) -> tuple[Ten
     pair_proj = proj[(slice(None),) * nd + (pairs,)]  # (..., P, 2, 3, 4)
     pair_w = w[(slice(None),) * nd + (pairs,)]  # (..., P, 2, N)
     hyp = _two_view_points(pair_pts, pair_proj, pair_w)  # (..., P, N, 3)
-    pix, depth = _project_homogeneous(proj[..., None, :, :, :], hyp[..., :, None, :, :])  # (..., P, V, N, ·)
+    pix, depth = _project_hypotheses(proj, hyp)  # (..., P, V, N, 2), (..., P, V, N)
     err = (pix - pts[..., None, :, :, :]).norm(dim=-1)  # (..., P, V, N)
     valid = w[..., None, :, :] > 0
     ok = valid & (depth > 0) & torch.isfinite(err)
