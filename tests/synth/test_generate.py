@@ -183,6 +183,9 @@ def test_rig_file_with_distortion(tmp_path):
     assert main(["synth", "--out", str(out), "--samples", "2", "--rig", str(path), "--quiet"]) == 0
     s = read_sample(out, 1)
     np.testing.assert_allclose(s["dist"], rig.dist, atol=1e-7)
+    # the same rig path with other contents would make the folder inconsistent: refused
+    preset_rig("ho3d").resized((96, 72)).to_camera_rig().to_file(path)
+    assert main(["synth", "--out", str(out), "--samples", "3", "--rig", str(path), "--quiet"]) == 2
     assert s["images"][0].shape == (72, 96, 3)
     for v in range(4):
         uv = cv_project(s["joints_world"], s["intrinsics"][v], s["dist"][v], s["cam_from_world"][v])

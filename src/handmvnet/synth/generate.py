@@ -354,6 +354,16 @@ def generate_dataset(config: SynthConfig, out: str | Path, samples: int, workers
     gen = SampleGenerator(config) if workers <= 1 else None
     fixed = gen.fixed_rig if gen else _peek_rig(config)
     v = fixed.num_views if fixed is not None else config.num_views
+    if fixed is not None and (root / "rig.json").is_file() and list_samples(root):
+        from ..data.native import read_rig
+
+        old = read_rig(root)
+        keys = ("intrinsics", "dist", "cam_from_world", "image_size")
+        same = old is not None and all(old[k].shape == getattr(fixed, k).shape
+                                       and np.allclose(old[k], getattr(fixed, k), atol=1e-6) for k in keys)
+        if not same:
+            raise InputError("the samples here were rendered with another rig (the rig file changed?); "
+                             "use a new --out", root / "rig.json")
     writer = NativeWriter(root, fixed.to_camera_rig() if fixed is not None else None, v,
                           hand_side=config.side, image_format=config.image_format,
                           extra_meta={"synth": config.fingerprint()})
