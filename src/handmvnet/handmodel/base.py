@@ -67,11 +67,9 @@ class HandModel(nn.Module):
         (child order 1..20, as :data:`handmvnet.skeleton.BONES`); directions are kept."""
         B = bone_scale.shape[0]
         model_rest = model_rest.expand(B, NUM_JOINTS, 3)
-        joints = [model_rest[:, 0]]
-        for c in range(1, NUM_JOINTS):
-            p = PARENTS[c]
-            joints.append(joints[p] + bone_scale[:, c - 1, None] * (model_rest[:, c] - model_rest[:, p]))
-        return torch.stack(joints, 1)
+        bones = bone_scale[..., None] * (model_rest[:, 1:] - model_rest[:, list(PARENTS[1:])])  # (B, 20, 3)
+        chains = model_rest[:, :1, None] + bones.reshape(B, 5, 4, 3).cumsum(2)  # bones are finger-major
+        return torch.cat([model_rest[:, :1], chains.reshape(B, 20, 3)], 1)
 
     def pose_offsets(self, rotations: torch.Tensor) -> torch.Tensor | None:
         """(B, N, 3) pose-dependent corrective offsets of the rest vertices, or None (open template)."""

@@ -45,6 +45,11 @@ FINGER_LEVEL16: tuple[tuple[int, int, int], ...] = tuple(
 )
 
 
+#: Order of [root, MCP level, PIP level, DIP level] (fingers in MANO21 order) → MANO16 order.
+_IK_ORDER_INV: list[int] = [[0, *[FINGER_LEVEL16[f][lv] for lv in range(3) for f in range(5)]].index(k)
+                            for k in range(16)]
+
+
 @dataclass
 class IKResult:
     """IK solution: ``rotations`` (B, 16, 3, 3) local MANO16, ``translation`` (B, 3) m, ``rest_joints``
@@ -148,8 +153,7 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
     chains = torch.tensor([list(f) for f in FINGERS], device=X.device)  # (5, 4)
     bones = X[:, chains[:, 1:]] - X[:, chains[:, :-1]]  # (B, 5, 3, 3)
     lengths = bones.norm(dim=-1)  # (B, 5, 3)
-    rot = [None] * 16
-    rot[0] = R0
+    locals_ = [R0[:, None]]
     g_par = R0[:, None].expand(B, 5, 3, 3)
     for lv in range(3):
         d_l = d[:, :, lv]
@@ -160,14 +164,12 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
             g = _hinge_twist(g_swing, u, safe_normalize(bones[:, :, lv + 1], u), a[:, :, lv + 1]) @ g_swing
         else:
             g = g_swing
-        local = g_par.transpose(-1, -2) @ g  # (B, 5, 3, 3)
-        for f in range(5):
-            rot[FINGER_LEVEL16[f][lv]] = local[:, f]
+        locals_.append(g_par.transpose(-1, -2) @ g)  # (B, 5, 3, 3)
         g_par = g
-    rotations = torch.stack(rot, 1)  # (B, 16, 3, 3)
+    rotations = torch.cat(locals_, 1)[:, _IK_ORDER_INV]  # (B, 16, 3, 3) in MANO16 order
     # Finger joints of the rest skeleton: model directions, input lengths.
-    for lv in range(3):
-        rest[:, chains[:, lv + 1]] = rest[:, chains[:, lv]] + lengths[:, :, lv, None] * d[:, :, lv]
+    steps = (lengths[..., None] * d).cumsum(2)  # (B, 5, 3, 3)
+    rest[:, chains[:, 1:]] = rest[:, chains[:, :1]] + steps
     translation = X[:, 0] - rest[:, 0]
     return IKResult(rotations, translation, rest, betas, mirrored)
 

@@ -40,31 +40,31 @@ def forward_kinematics(rotations: torch.Tensor, rest_joints: torch.Tensor
 
     ``rotations`` (B, 16, 3, 3): local rotations in the MANO16 tree (index 0 = global, about the
     wrist). ``rest_joints`` (B, 21, 3) or (21, 3): the rest skeleton (metres). The wrist stays at its
-    rest position (translation is added by the caller). Loops over the 3 finger levels only.
+    rest position (translation is added by the caller). Vectorised over the five fingers; the only
+    loop is over the 3 finger levels.
     """
     B = rotations.shape[0]
     rest = rest_joints.expand(B, NUM_JOINTS, 3) if rest_joints.dim() == 2 else rest_joints
-    world = [None] * 16
-    world[0] = rotations[:, 0]
+    # The level lists are aligned finger by finger, so level l+1's parents are level l in order.
+    g = rotations[:, :1]  # (B, 1, 3, 3)
+    levels = [g]
     for level in LEVELS[1:]:
-        idx = list(level)
-        par = [MANO16_PARENTS[k] for k in idx]
-        g_par = torch.stack([world[p] for p in par], 1)  # (B, 5, 3, 3)
-        g = g_par @ rotations[:, idx]
-        for i, k in enumerate(idx):
-            world[k] = g[:, i]
-    G = torch.stack(world, 1)  # (B, 16, 3, 3)
-    # Joints: the bone p -> c turns with the world rotation of the MANO16 joint at p.
-    owners = torch.tensor(_BONE_OWNER16[1:], device=rest.device)
-    parents = torch.tensor(PARENTS[1:], device=rest.device)
-    bones = rest[:, 1:] - rest[:, parents]  # (B, 20, 3)
-    posed_bones = (G[:, owners] @ bones[..., None])[..., 0]  # (B, 20, 3)
-    # Accumulate along the chains: 4 levels of depth (wrist -> MCP -> PIP -> DIP -> tip).
-    joints = [None] * NUM_JOINTS
-    joints[0] = rest[:, 0]
-    for c in range(1, NUM_JOINTS):
-        joints[c] = joints[PARENTS[c]] + posed_bones[:, c - 1]
-    return G, torch.stack(joints, 1)
+        g = g @ rotations[:, list(level)]  # (B, 5, 3, 3)
+        levels.append(g)
+    G = torch.cat(levels, 1)[:, _LEVEL_ORDER_INV]  # (B, 16, 3, 3) in MANO16 order
+    # Bone p -> c turns with the world rotation of the MANO16 joint at p; joints accumulate along each
+    # finger chain (bones 1..20 are finger-major: 4 per finger).
+    bones = rest[:, 1:] - rest[:, _PARENTS_1]  # (B, 20, 3)
+    posed_bones = (G[:, _BONE_OWNERS] @ bones[..., None])[..., 0]  # (B, 20, 3)
+    chains = rest[:, :1, None] + posed_bones.reshape(B, 5, 4, 3).cumsum(2)  # (B, 5, 4, 3)
+    return G, torch.cat([rest[:, :1], chains.reshape(B, 20, 3)], 1)
+
+
+#: Concatenated level order (0, 1, 4, 7, 10, 13, 2, ...) → MANO16 order.
+_LEVEL_ORDER_INV: list[int] = [[j for lv in LEVELS for j in lv].index(k) for k in range(16)]
+_PARENTS_1: list[int] = list(PARENTS[1:])
+assert all(MANO16_PARENTS[c] == p for lo, hi in zip(LEVELS[1:], LEVELS[2:]) for p, c in zip(lo, hi))
+_BONE_OWNERS: list[int] = list(_BONE_OWNER16[1:])
 
 
 def shape_matrices(model_rest: torch.Tensor, rest: torch.Tensor, min_scale: float = 0.25,
