@@ -183,16 +183,14 @@ def project_jacobian(points_world: Tensor, K: Tensor, dist: Tensor | None,
 
     Analytic chain: world → camera (R) → normalized (perspective division) → distortion → K.
     """
-    rot = cam_from_world[..., :3, :3]
+    rot = cam_from_world[..., None, :3, :3]  # (..., 1, 3, 3)
     points_cam = transform_points(cam_from_world, points_world)  # (..., N, 3)
-    x, y, z = points_cam.unbind(-1)
-    inv_z = 1 / z
-    norm = torch.stack([x * inv_z, y * inv_z], -1)
-    zero = torch.zeros_like(inv_z)
-    # d(x/z, y/z) / d(X, Y, Z): (..., N, 2, 3)
-    d_norm = torch.stack([torch.stack([inv_z, zero, -x * inv_z * inv_z], -1),
-                          torch.stack([zero, inv_z, -y * inv_z * inv_z], -1)], -2)
-    d_dist = distort_jacobian(norm, dist)  # (..., N, 2, 2)
-    k22 = K[..., None, :2, :2]  # (..., 1, 2, 2)
-    jac = k22 @ d_dist @ d_norm @ rot[..., None, :, :]  # (..., N, 2, 3)
+    inv_z = 1 / points_cam[..., 2:3]
+    norm = points_cam[..., :2] * inv_z  # (..., N, 2)
+    # d(x/z, y/z) / d(world) = (R₀ − (x/z) R₂) / z and (R₁ − (y/z) R₂) / z, each (..., N, 3); written
+    # out elementwise instead of chains of tiny matrix products.
+    d_nx = (rot[..., 0, :] - norm[..., 0:1] * rot[..., 2, :]) * inv_z
+    d_ny = (rot[..., 1, :] - norm[..., 1:2] * rot[..., 2, :]) * inv_z
+    a = K[..., None, :2, :2] @ distort_jacobian(norm, dist)  # (..., N, 2, 2): d pixels / d normalized
+    jac = a[..., :, 0:1] * d_nx[..., None, :] + a[..., :, 1:2] * d_ny[..., None, :]  # (..., N, 2, 3)
     return _apply_K(K, distort(norm, dist)), jac

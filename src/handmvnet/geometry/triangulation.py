@@ -203,15 +203,23 @@ def _two_view_points(pts: Tensor, proj: Tensor, w: Tensor) -> Tensor:
     pts = torch.where(w[..., None] > 0, pts, torch.zeros_like(pts))
     m = _normal_matrices(pts, proj, w)  # (..., N, 4, 4)
     m = m / m.diagonal(dim1=-2, dim2=-1).sum(-1)[..., None, None].clamp_min(torch.finfo(m.dtype).tiny)
+    x = _solve_sym3(m[..., :3, :3], -m[..., :3, 3])
+    ok = enough & torch.isfinite(x).all(-1)
+    return torch.where(ok[..., None], x, torch.full_like(x, float("nan")))
+
+
+def _solve_sym3(m: Tensor, r: Tensor) -> Tensor:
+    """Solve symmetric 3×3 systems m (..., 3, 3) x = r (..., 3) by Cramer's rule (elementwise ops).
+
+    Much faster than batched LAPACK for millions of tiny systems; inf / NaN where m is singular.
+    """
     a, b, c, d, e, f = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2], m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]
-    r0, r1, r2 = -m[..., 0, 3], -m[..., 1, 3], -m[..., 2, 3]
-    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d  # cofactors of the symmetric 3x3 block
+    r0, r1, r2 = r.unbind(-1)
+    ca, cb, cc = d * f - e * e, c * e - b * f, b * e - c * d  # cofactors
     cd, ce, cf = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * ca + b * cb + c * cc
-    x = torch.stack([ca * r0 + cb * r1 + cc * r2, cb * r0 + cd * r1 + ce * r2,
-                     cc * r0 + ce * r1 + cf * r2], -1) / det[..., None]
-    ok = enough & torch.isfinite(x).all(-1) & (det.abs() > 1e-300)
-    return torch.where(ok[..., None], x, torch.full_like(x, float("nan")))
+    return torch.stack([ca * r0 + cb * r1 + cc * r2, cb * r0 + cd * r1 + ce * r2,
+                        cc * r0 + ce * r1 + cf * r2], -1) / det[..., None]
 
 
 def _project_hypotheses(proj: Tensor, hyp: Tensor) -> tuple[Tensor, Tensor]:
@@ -339,7 +347,7 @@ def refine_points(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tens
         hess = (jw.transpose(-1, -2) @ jw).sum(-4)  # (..., N, 3, 3)
         grad = (jw.transpose(-1, -2) @ r[..., None]).sum(-4)  # (..., N, 3, 1)
         damped = hess + lam[..., None, None] * (hess * eye + 1e-12 * eye)
-        step = torch.linalg.solve(damped, -grad)[..., 0]  # (..., N, 3)
+        step = _solve_sym3(damped, -grad[..., 0])  # (..., N, 3)
         step = torch.where(usable[..., None] & torch.isfinite(step), step, torch.zeros_like(step))
         cand = x + step
         new_cost = residual_cost(cand)
