@@ -2,7 +2,8 @@
 
 Reports the median time per forward pass (batch B of V-view samples), the parameters, the FLOP per
 multi-view sample (torch's FlopCounterMode: a multiply-add counts as 2 FLOP), the achieved GFLOP/s and
-its fraction of a large matrix product of the same dtype timed in the same run.
+its fraction of a large matrix product of the same dtype timed in the same run (interleaved with the
+forward passes, so both see the same load from other processes).
 """
 
 from __future__ import annotations
@@ -53,29 +54,41 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _time(fn, iters: int, warmup: int, device) -> list[float]:
-    for _ in range(warmup):
-        fn()
+def _timed(fn, device) -> float:
+    t = time.perf_counter()
+    fn()
     _sync(device)
-    out = []
-    for _ in range(iters):
-        t = time.perf_counter()
-        fn()
-        _sync(device)
-        out.append(time.perf_counter() - t)
-    return out
+    return time.perf_counter() - t
 
 
-def matmul_gflops(size: int, dtype, device, iters: int = 8) -> float:
-    """GFLOP/s of a (size × size) @ (size × size) product (2·size³ FLOP), median of ``iters``."""
+def _matmul_fn(size: int, dtype, device):
+    """A (size × size) @ (size × size) product (2·size³ FLOP) as a closure."""
     import torch
 
     g = torch.Generator().manual_seed(0)
     a = torch.randn(size, size, generator=g).to(device, dtype)
     b = torch.randn(size, size, generator=g).to(device, dtype)
-    with torch.inference_mode():
-        times = _time(lambda: a @ b, iters, 2, device)
-    return 2 * size**3 / statistics.median(times) / 1e9
+
+    def fn():
+        with torch.inference_mode():
+            a @ b
+
+    return fn
+
+
+def time_interleaved(forward, matmul, iters: int, warmup: int, device, matmul_reps: int = 3):
+    """(forward times, matmul times) in seconds, measured alternately so that both see the same
+    machine load (other processes sharing the CPU): each iteration times one forward pass, then
+    ``matmul_reps`` matrix products."""
+    for _ in range(warmup):
+        forward()
+        matmul()
+    _sync(device)
+    fw, mm = [], []
+    for _ in range(iters):
+        fw.append(_timed(forward, device))
+        mm += [_timed(matmul, device) for _ in range(matmul_reps)]
+    return fw, mm
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,9 +132,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     forward()  # first pass: compilation when --compile
     first = time.perf_counter() - t0
-    times = _time(forward, args.iters, args.warmup, device)
+    matmul = _matmul_fn(args.matmul_size, dtype, device)
+    times, mm_times = time_interleaved(forward, matmul, args.iters, args.warmup, device)
     med = statistics.median(times)
-    mm = matmul_gflops(args.matmul_size, dtype, device)
+    mm = 2 * args.matmul_size**3 / statistics.median(mm_times) / 1e9
     achieved = flops["total"] / med / 1e9
     result = {
         "preset": cfg.name,
