@@ -216,7 +216,7 @@ def test_ik_with_betas_lands_on_the_joints(mano):
         want = (joints[:, 1:] - joints[:, par]).norm(dim=-1)
         return ((rest[:, 1:] - rest[:, par]).norm(dim=-1) - want).abs().mean()
 
-    assert bone_err(mano.shaped_rest(ik.betas, 128)[1]) < 0.5 * bone_err(mano.rest_joints[None].double())
+    assert bone_err(mano.shaped_joints(ik.betas)) < 0.5 * bone_err(mano.rest_joints[None].double())
 
 
 def test_mano_gradcheck_through_ik(mano):

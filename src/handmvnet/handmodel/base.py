@@ -34,6 +34,8 @@ class HandModel(nn.Module):
     ``rest_joints`` (21, 3) MANO21, ``parents`` (16,) MANO16 parents. ``side`` is 'right' or 'left'.
     ``tips_from_vertices`` tells whether fingertip joints are mesh vertices (MANO) or skeleton end
     points (open template). ``thumb_flex_twist`` (radians) orients the thumb's rest flexion axis for IK.
+    All buffers are non-persistent: they are rebuilt from their source (the generator, or the user's
+    MANO file), so a ``state_dict`` holding a hand model carries no template (nor MANO) data.
     """
 
     side: str
@@ -47,20 +49,26 @@ class HandModel(nn.Module):
         if side not in ("right", "left"):
             raise InputError(f"side must be 'right' or 'left', got {side!r}")
         self.side = side
-        self.register_buffer("template_vertices", vertices.float())
-        self.register_buffer("faces", faces.long())
-        self.register_buffer("skin_weights", weights.float())
-        self.register_buffer("rest_joints", joints.float())
-        self.register_buffer("parents", torch.tensor(MANO16_PARENTS))
+        self.register_buffer("template_vertices", vertices.float(), persistent=False)
+        self.register_buffer("faces", faces.long(), persistent=False)
+        self.register_buffer("skin_weights", weights.float(), persistent=False)
+        self.register_buffer("rest_joints", joints.float(), persistent=False)
+        self.register_buffer("parents", torch.tensor(MANO16_PARENTS), persistent=False)
 
     @property
     def num_vertices(self) -> int:
         return int(self.template_vertices.shape[0])
 
     # -- shape -------------------------------------------------------------------------------------
-    def shaped_rest(self, betas: torch.Tensor | None, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rest vertices (B|1, N, 3) and rest joints (B|1, 21, 3) for ``betas`` (B, S) or None."""
-        return self.template_vertices[None], self.rest_joints[None]
+    def shaped_joints(self, betas: torch.Tensor | None) -> torch.Tensor:
+        """(B|1, 21, 3) rest joints for shape ``betas`` (B, S) or None (the open template has no shape
+        space: always its rest joints)."""
+        return self.rest_joints[None]
+
+    def rest_vertices_cf(self, betas: torch.Tensor | None, rotations: torch.Tensor) -> torch.Tensor | None:
+        """(B, 3, N) per-hand rest vertices (shape and pose blend shapes applied), channels first, or
+        None when every hand shares ``template_vertices`` (the open template)."""
+        return None
 
     def rest_from_bone_scale(self, bone_scale: torch.Tensor, model_rest: torch.Tensor) -> torch.Tensor:
         """(B, 21, 3) rest skeleton whose 20 bones are the model's scaled by ``bone_scale`` (B, 20)
@@ -70,10 +78,6 @@ class HandModel(nn.Module):
         bones = bone_scale[..., None] * (model_rest[:, 1:] - model_rest[:, list(PARENTS[1:])])  # (B, 20, 3)
         chains = model_rest[:, :1, None] + bones.reshape(B, 5, 4, 3).cumsum(2)  # bones are finger-major
         return torch.cat([model_rest[:, :1], chains.reshape(B, 20, 3)], 1)
-
-    def pose_offsets(self, rotations: torch.Tensor) -> torch.Tensor | None:
-        """(B, N, 3) pose-dependent corrective offsets of the rest vertices, or None (open template)."""
-        return None
 
     # -- forward -----------------------------------------------------------------------------------
     def forward(self, rotations: torch.Tensor, translation: torch.Tensor | None = None,
@@ -99,20 +103,18 @@ class HandModel(nn.Module):
         rotations = rotations.to(self.template_vertices.dtype) if not rotations.is_floating_point() \
             else rotations
         dtype = rotations.dtype
-        v_rest, j_model = self.shaped_rest(betas, B)
-        v_rest, j_model = v_rest.to(dtype), j_model.to(dtype)
-        offsets = self.pose_offsets(rotations)  # (B, N, 3) or None
+        j_model = self.shaped_joints(betas).to(dtype)  # (B|1, 21, 3)
+        v_cf = self.rest_vertices_cf(betas, rotations)  # (B, 3, N) or None
         if rest_joints is None and bone_scale is not None:
             rest_joints = self.rest_from_bone_scale(bone_scale.to(dtype), j_model)
         if rest_joints is not None:
             rest = rest_joints.to(dtype).expand(B, NUM_JOINTS, 3)
             bound = j_model
-            if self.tips_from_vertices and offsets is not None:
+            if self.tips_from_vertices and v_cf is not None:
                 # Reshape each distal bone from where its fingertip vertex really is (pose blend shapes
                 # move it) so that the fingertip vertices land on the wanted skeleton's tips.
-                tips = list(self.fingertip_vertices)
                 bound = j_model.expand(B, NUM_JOINTS, 3).clone()
-                bound[:, list(TIPS)] = (v_rest[:, tips] + offsets[:, tips]).expand(B, len(tips), 3)
+                bound[:, list(TIPS)] = v_cf[:, :, list(self.fingertip_vertices)].transpose(1, 2)
             shape = lbs.shape_matrices(bound, rest)
         else:
             rest, shape = j_model.expand(B, NUM_JOINTS, 3), None
@@ -122,14 +124,10 @@ class HandModel(nn.Module):
             t = translation.to(dtype)
             T = torch.cat([T[..., :3], T[..., 3:] + t[:, None, :, None]], -1)
             joints = joints + t[:, None, :]
-        weights = self.skin_weights.to(dtype)
-        if offsets is None and v_rest.shape[0] == 1:
+        if v_cf is None:
             verts = lbs.blend_fixed(self._skin_points(dtype), T)
         else:
-            v = v_rest.expand(B, -1, 3)
-            if offsets is not None:
-                v = v + offsets
-            verts = lbs.blend(v, weights, T)
+            verts = lbs.blend_cf(v_cf, self.skin_weights.to(dtype), T)
         if self.tips_from_vertices:
             joints = joints.clone()
             joints[:, list(TIPS)] = verts[:, list(self.fingertip_vertices)]

@@ -136,7 +136,7 @@ def solve_ik(model: HandModel, joints: torch.Tensor | np.ndarray, check_side: bo
     X = X.to(dtype)
     B = X.shape[0]
     betas = model.fit_betas(X) if (fit_shape and hasattr(model, "fit_betas")) else None
-    rest0 = model.shaped_rest(betas, B)[1].to(dtype).expand(B, NUM_JOINTS, 3)
+    rest0 = model.shaped_joints(betas).to(dtype).expand(B, NUM_JOINTS, 3)
     mirrored = mirrored_palm(model, X, rest0)
     if check_side and bool(mirrored.any()):
         ids = mirrored.nonzero().flatten().tolist()[:5]

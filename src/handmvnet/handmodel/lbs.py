@@ -141,12 +141,16 @@ def blend(vertices: torch.Tensor, weights: torch.Tensor, transforms: torch.Tenso
 
     ``weights`` (N, 16), ``transforms`` (B, 16, 3, 4): ``v' = Σ_k w_vk (A_k v + t_k)``.
     """
+    return blend_cf(vertices.transpose(1, 2), weights, transforms)
+
+
+def blend_cf(vertices_cf: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """:func:`blend` for channel-first rest vertices (B, 3, N): one GEMM ``(12B, 16) @ (16, N)`` for the
+    blended transforms, then contiguous elementwise work; returns a (B, N, 3) view."""
     B = transforms.shape[0]
-    M = transforms.permute(0, 2, 3, 1).reshape(B * 12, 16) @ weights.T  # (B·12, N): one GEMM
-    M = M.view(B, 3, 4, -1)
-    v = vertices.transpose(1, 2)  # (B, 3, N)
-    out = M[:, :, 3] + M[:, :, 0] * v[:, None, 0] + M[:, :, 1] * v[:, None, 1] + M[:, :, 2] * v[:, None, 2]
-    return out.transpose(1, 2)  # (B, N, 3)
+    M = (transforms.permute(0, 2, 3, 1).reshape(B * 12, 16) @ weights.T).view(B, 3, 4, -1)  # (B, 3, 4, N)
+    out = (M[:, :, :3] * vertices_cf[:, None]).sum(2) + M[:, :, 3]  # (B, 3, N)
+    return out.transpose(1, 2)
 
 
 def pose_features(rotations: torch.Tensor) -> torch.Tensor:

@@ -161,15 +161,26 @@ class ManoModel(HandModel):
         joints = self._rest21(v[None], jreg)[0]
         super().__init__(v, torch.as_tensor(data["f"]), torch.as_tensor(data["weights"], dtype=torch.float32),
                          joints, side)
-        self.register_buffer("J_regressor", jreg)
-        self.register_buffer("shapedirs", shapedirs)
-        n = v.shape[0]
-        posedirs = torch.as_tensor(data["posedirs"], dtype=torch.float32).reshape(n * 3, 135)
-        self.register_buffer("posedirs", posedirs)
+        self.register_buffer("J_regressor", jreg, persistent=False)
+        self.register_buffer("shapedirs", shapedirs, persistent=False)
+        n, S = v.shape[0], shapedirs.shape[-1]
+        posedirs = torch.as_tensor(data["posedirs"], dtype=torch.float32)  # (N, 3, 135)
+        self.register_buffer("posedirs", posedirs.reshape(n * 3, 135), persistent=False)
+        # Channel-first copies for the batched path (rows ordered (xyz, vertex)), and the rest joints'
+        # own shape directions (joints are linear in the betas).
+        self.register_buffer("template_cf", v.T.contiguous(), persistent=False)
+        self.register_buffer("shapedirs_cf", shapedirs.permute(1, 0, 2).reshape(3 * n, S).contiguous(),
+                             persistent=False)
+        self.register_buffer("posedirs_cf", posedirs.permute(1, 0, 2).reshape(3 * n, 135).contiguous(),
+                             persistent=False)
+        joint_dirs = self._rest21(shapedirs.permute(2, 0, 1), jreg).permute(1, 2, 0)  # (21, 3, S)
+        self.register_buffer("joint_shapedirs", joint_dirs.contiguous(), persistent=False)
         comps = data.get("hands_components", np.eye(45))
         mean = data.get("hands_mean", np.zeros(45))
-        self.register_buffer("hands_components", torch.as_tensor(np.asarray(comps), dtype=torch.float32))
-        self.register_buffer("hands_mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32).reshape(45))
+        self.register_buffer("hands_components", torch.as_tensor(np.asarray(comps), dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("hands_mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32).reshape(45),
+                             persistent=False)
 
     @classmethod
     def from_dir(cls, mano_dir: str | Path, side: str = "right") -> ManoModel:
@@ -195,15 +206,28 @@ class ManoModel(HandModel):
         out[:, list(TIPS)] = v[:, list(MANO_FINGERTIP_VERTS)]
         return out
 
-    def shaped_rest(self, betas: torch.Tensor | None, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        v = self.template_vertices[None]
+    def shaped_joints(self, betas: torch.Tensor | None) -> torch.Tensor:
+        """(B|1, 21, 3) rest joints ``J(β) = J(0) + joint_shapedirs · β`` (regressed joints and fingertip
+        vertices are linear in β)."""
+        if betas is None:
+            return self.rest_joints[None]
+        b = betas if betas.is_floating_point() else betas.to(self.rest_joints.dtype)
+        S = min(b.shape[-1], self.num_betas)
+        dirs = self.joint_shapedirs[..., :S].to(b.dtype).reshape(-1, S)  # (63, S)
+        return self.rest_joints.to(b.dtype)[None] + (b[:, :S] @ dirs.T).view(-1, NUM_JOINTS, 3)
+
+    def rest_vertices_cf(self, betas: torch.Tensor | None, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, 3, N) ``v_template + shapedirs·β + posedirs·vec(R_1..15 − I)``, channels first."""
+        dtype = rotations.dtype
+        B, n = rotations.shape[0], self.num_vertices
+        v = pose_features(rotations) @ self.posedirs_cf.to(dtype).T  # (B, 3N)
         if betas is not None:
-            b = betas.to(self.shapedirs.dtype) if not betas.is_floating_point() else betas
-            S = min(b.shape[-1], self.num_betas)
-            v = v.to(b.dtype) + torch.einsum("nds,bs->bnd", self.shapedirs[..., :S].to(b.dtype), b[:, :S])
-        return v, self._rest21(v, self.J_regressor)
+            S = min(betas.shape[-1], self.num_betas)
+            v = v + betas[:, :S].to(dtype) @ self.shapedirs_cf[:, :S].to(dtype).T
+        return v.view(B, 3, n) + self.template_cf.to(dtype)
 
     def pose_offsets(self, rotations: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) MANO's pose-corrective offsets ``posedirs · vec(R_1..15 − I)``."""
         feat = pose_features(rotations)  # (B, 135)
         return (feat @ self.posedirs.to(feat.dtype).T).reshape(rotations.shape[0], -1, 3)
 
@@ -215,10 +239,8 @@ class ManoModel(HandModel):
         """
         dtype = joints.dtype
         S = self.num_betas
-        v0 = self.template_vertices.to(dtype)[None]
-        a = self._rest21(v0, self.J_regressor)[0]  # (21, 3)
-        dirs = self.shapedirs.to(dtype).permute(2, 0, 1)  # (S, N, 3)
-        Bm = self._rest21(dirs, self.J_regressor).permute(1, 2, 0)  # (21, 3, S)
+        a = self.rest_joints.to(dtype)  # (21, 3)
+        Bm = self.joint_shapedirs.to(dtype)  # (21, 3, S)
         par = list(PARENTS[1:])
         a_b = a[1:] - a[par]  # (20, 3)
         B_b = Bm[1:] - Bm[par]  # (20, 3, S)
