@@ -80,8 +80,11 @@ CHUNK_ELEMENTS = 1 << 15
 
 
 def _chunkable(pts: Tensor, shared: bool) -> bool:
-    """Whether points (..., V, N, 2) with shared (un-batched) cameras are worth processing in chunks."""
-    return shared and pts[..., 0].numel() > 2 * CHUNK_ELEMENTS
+    """Whether points (..., V, N, 2) with shared (un-batched) cameras are worth processing in chunks.
+
+    Only on CPU, where cache-sized temporaries pay; a GPU prefers one pass.
+    """
+    return shared and pts.device.type == "cpu" and pts[..., 0].numel() > 2 * CHUNK_ELEMENTS
 
 
 def _flat_chunks(pts: Tensor, w: Tensor, fn) -> tuple[Tensor, Tensor | None]:
