@@ -347,10 +347,10 @@ def refine_points(points_world: Tensor, points_2d: Tensor, K: Tensor, dist: Tens
         live = (w[..., None] > 0) & torch.isfinite(r)
         r = torch.where(live, r, torch.zeros_like(r))
         jw = torch.where(live[..., None], jw, torch.zeros_like(jw))
-        hess = (jw.transpose(-1, -2) @ jw).sum(-4)  # (..., N, 3, 3)
-        grad = (jw.transpose(-1, -2) @ r[..., None]).sum(-4)  # (..., N, 3, 1)
+        hess = torch.einsum("...vnci,...vncj->...nij", jw, jw)  # (..., N, 3, 3) JᵀJ over views
+        grad = torch.einsum("...vnci,...vnc->...ni", jw, r)  # (..., N, 3) Jᵀr
         damped = hess + lam[..., None, None] * (hess * eye + 1e-12 * eye)
-        step = _solve_sym3(damped, -grad[..., 0])  # (..., N, 3)
+        step = _solve_sym3(damped, -grad)  # (..., N, 3)
         step = torch.where(usable[..., None] & torch.isfinite(step), step, torch.zeros_like(step))
         cand = x + step
         new_cost = residual_cost(cand)
