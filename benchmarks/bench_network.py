@@ -22,6 +22,7 @@ def main() -> int:
     p.add_argument("--views", default="8")
     p.add_argument("--iters", default="10")
     p.add_argument("--warmup", default="3")
+    p.add_argument("--compile", action="store_true", help="also pass --compile (TorchInductor)")
     p.add_argument("--json-dir", default=None, help="write bench_<dtype>.json files here")
     a = p.parse_args()
     rc = 0
@@ -45,6 +46,8 @@ def main() -> int:
             "--warmup",
             a.warmup,
         ]
+        if a.compile:
+            argv.append("--compile")
         if a.json_dir:
             argv += ["--json", os.path.join(a.json_dir, f"bench_{dtype}.json")]
         rc = rc or cli.main(argv)
