@@ -126,3 +126,8 @@ def test_gradcheck_through_lbs(model):
 def test_bad_rotation_shape(model):
     with pytest.raises(ValueError, match="rotations must have shape"):
         model(torch.eye(3).repeat(2, 15, 1, 1))
+
+
+def test_state_dict_carries_no_model_data(model):
+    # Hand models are rebuilt from their source; checkpoints holding one must not embed (MANO) data.
+    assert model.state_dict() == {}
