@@ -358,7 +358,7 @@ def test_pretrained_from_local_file(tmp_path, suffix):
 def test_attached_hand_model_gives_vertices(tiny, monkeypatch):
     calls = {}
 
-    def joints_to_mesh(hand_model, joints):
+    def joints_to_mesh(hand_model, joints, **kwargs):
         calls["joints"] = joints
         return types.SimpleNamespace(vertices=joints.repeat(1, 2, 1) * hand_model.scale)
 
@@ -377,3 +377,17 @@ def test_attached_hand_model_gives_vertices(tiny, monkeypatch):
         assert not any(k.startswith("hand_model") for k in tiny.state_dict())
     finally:
         tiny.attach_hand_model(None)
+
+
+def test_open_hand_model_mesh(tiny):
+    from handmvnet.handmodel import load_hand_model
+
+    hand = load_hand_model("open")
+    tiny.attach_hand_model(hand)
+    try:
+        with torch.no_grad():
+            out = tiny(**make_inputs(2, 3), cam_from_world=rig(2, 3))
+    finally:
+        tiny.attach_hand_model(None)
+    assert out.vertices.shape == (2, hand.template_vertices.shape[0], 3)
+    assert torch.isfinite(out.vertices).all()

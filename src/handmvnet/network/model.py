@@ -213,7 +213,8 @@ class HandMvNet(nn.Module):
             from ..handmodel.ik import joints_to_mesh
 
             target = out.joints_abs if out.joints_abs is not None else joints
-            out.vertices = joints_to_mesh(hand_model, target).vertices
+            # a mispredicted (mirrored) palm must not stop inference: no side check here
+            out.vertices = joints_to_mesh(hand_model, target, check_side=False).vertices
         return out
 
     @property
