@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from handmvnet.handmodel import load_hand_model
-from handmvnet.handmodel.lbs import blend, blend_fixed, skinning_points
+from handmvnet.handmodel.lbs import blend, blend_fixed, blend_grouped, skinning_groups, skinning_points
 from handmvnet.handmodel.rotations import axis_angle_to_matrix
 from handmvnet.skeleton import MANO16_PARENTS, MANO16_TO_MANO21, PARENTS
 
@@ -75,7 +75,12 @@ def test_fixed_and_per_hand_blends_agree(model):
     v, w = model.template_vertices, model.skin_weights
     a = blend_fixed(skinning_points(v, w), T)
     b = blend(v[None].expand(4, -1, -1), w, T)
+    c = blend_grouped(model._skin_groups(torch.float64), T, model.num_vertices)
     np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-12)
+    np.testing.assert_allclose(c.numpy(), b.numpy(), atol=1e-12)
+    # The template is stored sorted into six groups of at most 6 joints each.
+    groups = skinning_groups(w)
+    assert len(groups) <= 6 and all(len(js) <= 6 for _, _, js in groups)
 
 
 def test_bone_scale_sets_bone_lengths_and_batch_items_are_independent(model):

@@ -125,7 +125,7 @@ class HandModel(nn.Module):
             T = torch.cat([T[..., :3], T[..., 3:] + t[:, None, :, None]], -1)
             joints = joints + t[:, None, :]
         if v_cf is None:
-            verts = lbs.blend_fixed(self._skin_points(dtype), T)
+            verts = lbs.blend_grouped(self._skin_groups(dtype), T, self.num_vertices)
         else:
             verts = lbs.blend_cf(v_cf, self.skin_weights.to(dtype), T)
         if self.tips_from_vertices:
@@ -133,17 +133,20 @@ class HandModel(nn.Module):
             joints[:, list(TIPS)] = verts[:, list(self.fingertip_vertices)]
         return HandOutput(verts, joints, rotations)
 
-    def _skin_points(self, dtype: torch.dtype) -> torch.Tensor:
-        """Cached ``w_vk · [v, 1]`` (N, 64) for :func:`lbs.blend_fixed` (rebuilt if the buffers change
-        dtype, device or storage)."""
+    def _skin_groups(self, dtype: torch.dtype) -> list:
+        """Cached per-group skinning products for :func:`lbs.blend_grouped` (rebuilt if the buffers
+        change dtype, device or storage)."""
         key = (dtype, self.template_vertices.device, self.template_vertices.data_ptr(),
                self.skin_weights.data_ptr())
-        cache = getattr(self, "_skin_points_cache", None)
+        cache = getattr(self, "_skin_groups_cache", None)
         if cache is not None and cache[0] == key:
             return cache[1]
         pts = lbs.skinning_points(self.template_vertices.to(dtype), self.skin_weights.to(dtype))
-        object.__setattr__(self, "_skin_points_cache", (key, pts))
-        return pts
+        pts = pts.reshape(self.num_vertices, 16, 4)
+        groups = [(s, e, js, pts[s:e, list(js)].reshape(e - s, 4 * len(js)).contiguous())
+                  for s, e, js in lbs.skinning_groups(self.skin_weights)]
+        object.__setattr__(self, "_skin_groups_cache", (key, groups))
+        return groups
 
 
 class OpenHandModel(HandModel):

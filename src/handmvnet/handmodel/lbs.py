@@ -130,6 +130,47 @@ def blend_fixed(points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
     return out.reshape(-1, B, 3).permute(1, 0, 2)
 
 
+#: Joint sets a vertex's weights may fall in (palm + knuckles, then each finger chain + root, in
+#: MANO16 finger order); vertices sorted by set give a handful of contiguous skinning groups.
+GROUP_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
+    (0, 1 + 3 * f, 2 + 3 * f, 3 + 3 * f) for f in range(5)
+)
+
+
+def skinning_groups(weights: torch.Tensor) -> list[tuple[int, int, tuple[int, ...]]]:
+    """Runs ``(start, end, joints)`` of consecutive vertices whose non-zero weights (N, 16) all lie in
+    one of :data:`GROUP_JOINTS` (else in all 16 joints)."""
+    ids = []
+    for row in (weights > 0).cpu().tolist():
+        nz = {k for k, on in enumerate(row) if on}
+        ids.append(next((g for g, js in enumerate(GROUP_JOINTS) if nz <= set(js)), len(GROUP_JOINTS)))
+    runs, start = [], 0
+    for i in range(1, len(ids) + 1):
+        if i == len(ids) or ids[i] != ids[start]:
+            g = ids[start]
+            runs.append((start, i, GROUP_JOINTS[g] if g < len(GROUP_JOINTS) else tuple(range(16))))
+            start = i
+    return runs
+
+
+def blend_grouped(groups: list[tuple[int, int, tuple[int, ...], torch.Tensor]], transforms: torch.Tensor,
+                  num_vertices: int) -> torch.Tensor:
+    """:func:`blend_fixed` one vertex group at a time: ``groups`` holds ``(start, end, joints, points)``
+    with ``points`` (end − start, 4·len(joints)) the products ``w_vk · [v, 1]`` of those vertices and
+    joints. Same result when no weight falls outside its group, with 4–6 joints per vertex instead of
+    16 in the GEMMs. Returns a (B, N, 3) view of an (N, B, 3) tensor.
+    """
+    B = transforms.shape[0]
+    t = transforms.permute(1, 3, 0, 2).reshape(16, 4, B * 3)  # (16, 4, B·3)
+    if torch.is_grad_enabled() and (transforms.requires_grad or any(g[3].requires_grad for g in groups)):
+        out = torch.cat([points @ t[list(js)].reshape(4 * len(js), B * 3) for _, _, js, points in groups], 0)
+    else:  # each group's GEMM writes straight into its rows
+        out = transforms.new_empty(num_vertices, B * 3)
+        for start, end, js, points in groups:
+            torch.mm(points, t[list(js)].reshape(4 * len(js), B * 3), out=out[start:end])
+    return out.view(num_vertices, B, 3).permute(1, 0, 2)
+
+
 def skinning_points(vertices: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """(N, 16·4) ``w_vk · [v, 1]`` for rest vertices (N, 3) and skinning weights (N, 16)."""
     vh = torch.cat([vertices, torch.ones_like(vertices[:, :1])], -1)  # (N, 4)

@@ -28,6 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..skeleton import FINGERS, MANO16_TO_MANO21, NUM_JOINTS
+from .lbs import GROUP_JOINTS
 
 #: Grid step (m) of the polygonisation: about 4,000 vertices.
 GRID_STEP = 0.0036
@@ -325,9 +326,7 @@ def _generate_mesh(step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
 REGION16: tuple[int, ...] = (0,) + tuple(1 + (k - 1) // 3 for k in range(1, 16))
 #: Joints a vertex of each region may be bound to: palm vertices blend with the first joint of
 #: every finger (knuckles), finger vertices with their own chain and the root only.
-REGION_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
-    (0, 1 + 3 * f, 2 + 3 * f, 3 + 3 * f) for f in range(5)
-)
+REGION_JOINTS: tuple[tuple[int, ...], ...] = GROUP_JOINTS
 
 
 def _skin_weights(verts: np.ndarray, faces: np.ndarray, tau: float = 0.0025, rounds: int = 6,
@@ -355,6 +354,14 @@ def _skin_weights(verts: np.ndarray, faces: np.ndarray, tau: float = 0.0025, rou
 def _right_template() -> Template:
     verts, faces = _generate_mesh()
     weights = _skin_weights(verts, faces)
+    # Store the vertices sorted by skinning group (palm, then each finger) so that skinning runs one
+    # small GEMM per group (handmvnet.handmodel.lbs.blend_grouped).
+    group = np.array([next(g for g, js in enumerate(REGION_JOINTS) if set(np.nonzero(w)[0]) <= set(js))
+                      for w in weights])
+    order = np.argsort(group, kind="stable")
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    verts, weights, faces = verts[order], weights[order], inverse[faces]
     return Template(verts.astype(np.float32), faces, rest_joints().astype(np.float32),
                     weights.astype(np.float32))
 
