@@ -152,7 +152,7 @@ class HandModel(nn.Module):
 class OpenHandModel(HandModel):
     """The embedded open template (:mod:`handmvnet.handmodel.open_template`), right or left."""
 
-    thumb_flex_twist = 0.9
+    thumb_flex_twist = -0.8
 
     def __init__(self, side: str = "right"):
         from .open_template import open_template

@@ -87,7 +87,7 @@ def rest_flex_axes(model: HandModel, rest: torch.Tensor) -> tuple[torch.Tensor, 
     chains = torch.tensor([[f[lv] for lv in range(4)] for f in FINGERS], device=rest.device)  # (5, 4)
     d = safe_normalize(rest[:, chains[:, 1:]] - rest[:, chains[:, :-1]])  # (B, 5, 3, 3)
     n = palm_frame(rest)[..., 2]  # (B, 3)
-    n = -n if model.side == "right" else n  # frame normal points palmar for right hands
+    n = n if model.side == "right" else -n  # the back-of-hand normal (the frame normal flips for left hands)
     a = safe_normalize(torch.linalg.cross(n[:, None, None].expand_as(d), d, dim=-1))
     twist = torch.zeros(5, dtype=rest.dtype, device=rest.device)
     twist[0] = model.thumb_flex_twist * (1.0 if model.side == "right" else -1.0)

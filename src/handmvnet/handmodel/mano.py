@@ -150,7 +150,7 @@ class ManoModel(HandModel):
 
     tips_from_vertices = True
     fingertip_vertices = MANO_FINGERTIP_VERTS
-    thumb_flex_twist = 0.9
+    thumb_flex_twist = -0.8
     #: Prior weight (m²) on betas in :meth:`fit_betas`: a 1 mm bone error costs as much as β_i = 1.
     BETA_PRIOR = 1e-6
 
