@@ -145,3 +145,16 @@ def test_numpy_input_and_batch_independence(model):
     a = joints_to_mesh(model, joints.numpy())
     b = joints_to_mesh(model, joints[2:3])
     np.testing.assert_allclose(a.vertices[2].numpy(), b.vertices[0].numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_positive_flexion_bends_towards_the_palm(side):
+    from handmvnet.handmodel.ik import rest_flex_axes
+    from handmvnet.handmodel.rotations import axis_angle_to_matrix
+
+    m = load_hand_model("open", side=side).double()
+    d, a = rest_flex_axes(m, m.rest_joints[None])
+    bent = (axis_angle_to_matrix(a[0] * 0.5) @ d[0][..., None])[..., 0]  # (5, 3, 3)
+    assert (bent[..., 1] < d[0][..., 1] - 0.2).all()  # the palm faces -y in the template frame
+    # The thumb curls across the palm, towards the other fingers (+z).
+    assert (bent[0, 1:, 2] > d[0, 0, 1:, 2]).all()
