@@ -39,7 +39,7 @@ trainer:
   accumulate_grad_batches: 1
   gradient_clip_val: 1.0
   val_check_interval: 150        # optimiser steps between validations (also writes best.ckpt)
-  check_val_every_n_epoch: 1
+  check_val_every_n_epoch: null   # validations count optimiser steps across epochs
   log_every_n_steps: 10
   checkpoint_every_n_steps: 150  # last.ckpt for --resume
   seed: 0
