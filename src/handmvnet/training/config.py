@@ -111,10 +111,10 @@ class TrainerConfig:
     accumulate_grad_batches: int = 2
     deterministic: bool = False
     seed: int = 0
-    val_check_interval: float | int | None = None
+    val_check_interval: int | float | None = None  # int: steps, float: fraction of an epoch
     check_val_every_n_epoch: int | None = 1
-    limit_train_batches: float | int | None = None
-    limit_val_batches: float | int | None = None
+    limit_train_batches: int | float | None = None
+    limit_val_batches: int | float | None = None
     num_sanity_val_steps: int = 0
     log_every_n_steps: int = 10
     #: also write ``last.ckpt`` every this many optimiser steps (0 = only at validation / epoch end)
