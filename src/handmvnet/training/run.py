@@ -212,8 +212,23 @@ def fit(spec: RunSpec, extra_callbacks: Sequence[Any] = (), datasets: dict[str, 
     has_val = "val" in dm.datasets and len(dm.datasets["val"]) > 0
     if len(dm.datasets["train"]) == 0:
         raise ConfigError(f"split '{cfg.data.train_split}' of {cfg.data.root} has no samples")
-    trainer = build_trainer(spec, has_val, extra_callbacks)
-    trainer.fit(module, datamodule=dm, ckpt_path=str(spec.resume_from) if spec.resume_from else None)
+    t = cfg.trainer
+    batches = -(-len(dm.datasets["train"]) // cfg.data.batch_size)
+    if (has_val and isinstance(t.val_check_interval, int) and t.check_val_every_n_epoch is not None
+            and t.val_check_interval > batches):
+        raise ConfigError(f"'trainer.val_check_interval' ({t.val_check_interval} steps) exceeds the "
+                          f"{batches} batches of an epoch; set 'trainer.check_val_every_n_epoch: null' to "
+                          "count steps across epochs")
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    try:
+        trainer = build_trainer(spec, has_val, extra_callbacks)
+    except (MisconfigurationException, ValueError, ModuleNotFoundError) as e:  # Trainer's own checks
+        raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=str(spec.resume_from) if spec.resume_from else None)
+    except MisconfigurationException as e:
+        raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
     if trainer.global_step > 0 and not trainer.interrupted:
         save_final(trainer, spec.run_dir / "checkpoints" / "last.ckpt")
     return trainer
