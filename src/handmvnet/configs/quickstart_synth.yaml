@@ -29,7 +29,7 @@ data:
 # predicted wrist (as MPJPE_rel is), so a short run does not spend its steps pinning the wrist at 0
 loss: {recenter: true}
 optim: {lr: 1.0e-3, weight_decay: 0.05}   # 10x the paper's lr: a 15-minute budget, not 100 epochs
-schedule: {milestones: [1000, 1300], gamma: 0.3, interval: step}
+schedule: {milestones: [1600, 2000], gamma: 0.3, interval: step}   # ~2300 steps fit in 15 min on 2 quiet cores
 trainer:
   accelerator: cpu
   devices: 1
