@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from _evalfix import make_synth
 
+from _synthfix import make_synth
 from handmvnet.cli import main
 
 

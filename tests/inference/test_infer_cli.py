@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from _inferfix import make_synth
 
+from _synthfix import make_synth
 from handmvnet.cli import main
 from handmvnet.inference.pipeline import fit_translation, track_boxes
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from _trainfix import TINY, make_synth
+
+from _synthfix import TINY, make_synth
 
 CONFIG = str(Path(__file__).resolve().parents[2] / "src" / "handmvnet" / "configs" / "test_tiny.yaml")
 

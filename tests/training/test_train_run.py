@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from _trainfix import TINY, make_synth
 
+from _synthfix import TINY, make_synth
 from handmvnet.cli import main
 from handmvnet.training.callbacks import StopAtStep, atomic_torch_save
 from handmvnet.training.run import fit, prepare_run

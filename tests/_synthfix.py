@@ -1,4 +1,4 @@
-"""Shared fixtures of the training tests: a tiny synthetic native dataset and config overrides."""
+"""Shared fixtures of the training, evaluation and inference tests: a tiny native dataset, overrides."""
 
 from __future__ import annotations
 
