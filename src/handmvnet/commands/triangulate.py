@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .rig import _units
+
 NAME = "triangulate"
 HELP = "triangulate multi-view 2D keypoints with a camera rig"
 DESCRIPTION = (
@@ -13,13 +15,6 @@ DESCRIPTION = (
     "world metres (NaN where fewer than two views), 'num_views' (F, J) and 'reprojection_error_px' (F, J), "
     "the mean over the views used."
 )
-
-
-def _units(text: str) -> str | float:
-    try:
-        return float(text)
-    except ValueError:
-        return text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
