@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from handmvnet.handmodel.ik import FINGER_LEVEL16, rest_flex_axes
 from handmvnet.handmodel.rotations import axis_angle_to_matrix
+from handmvnet.skeleton import MANO16_PARENTS
 
 
 def _uniform(g: torch.Generator, shape, lo: float, hi: float, dtype) -> torch.Tensor:
@@ -47,3 +49,16 @@ def plausible_hands(model, batch: int, seed: int = 0, dtype=torch.float64, bone_
     trans = torch.randn(batch, 3, generator=g, dtype=dtype) * 0.2
     out = model.double()(rot, trans, bone_scale=scale)
     return out.joints, rot, scale
+
+
+def reference_chain(j16: np.ndarray, rot: np.ndarray) -> list[np.ndarray]:
+    """Independent forward kinematics for the tests: world transforms G_k = G_p [R_k | J_k − J_p] (4×4),
+    one joint at a time over the MANO16 tree, from rest joints j16 (16, 3) and local rotations (16, 3, 3)."""
+    G: list[np.ndarray] = []
+    for k in range(16):
+        local = np.eye(4)
+        local[:3, :3] = rot[k]
+        p = MANO16_PARENTS[k]
+        local[:3, 3] = j16[k] - (j16[p] if p >= 0 else 0)
+        G.append(local if p < 0 else G[p] @ local)
+    return G

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _handmodel_poses import reference_chain
 
 from handmvnet.handmodel import load_hand_model
 from handmvnet.handmodel.lbs import blend, blend_fixed, blend_grouped, skinning_groups, skinning_points
 from handmvnet.handmodel.rotations import axis_angle_to_matrix
-from handmvnet.skeleton import MANO16_PARENTS, MANO16_TO_MANO21, PARENTS
+from handmvnet.skeleton import MANO16_TO_MANO21, PARENTS
 
 
 @pytest.fixture(scope="module")
@@ -20,13 +21,7 @@ def model():
 def reference_lbs(v, w, joints21, rot, trans):
     """Textbook LBS with 4×4 matrices, one joint at a time (numpy): G_k = G_p [R_k | J_k − J_p]."""
     j16 = joints21[list(MANO16_TO_MANO21)]
-    G = [None] * 16
-    for k in range(16):
-        local = np.eye(4)
-        local[:3, :3] = rot[k]
-        p = MANO16_PARENTS[k]
-        local[:3, 3] = j16[k] - (j16[p] if p >= 0 else 0)
-        G[k] = local if p < 0 else G[p] @ local
+    G = reference_chain(j16, rot)
     vh = np.concatenate([v, np.ones((len(v), 1))], 1)
     out = np.zeros_like(v)
     for k in range(16):

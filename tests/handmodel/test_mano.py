@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
-from _handmodel_poses import plausible_rotations
+from _handmodel_poses import plausible_rotations, reference_chain
 
 from handmvnet.errors import InputError, UnsafePickleError
 from handmvnet.handmodel import load_hand_model
@@ -20,7 +20,7 @@ from handmvnet.handmodel.ik import joints_to_mesh, solve_ik
 from handmvnet.handmodel.mano import ManoModel, read_mano_pickle
 from handmvnet.handmodel.rotations import axis_angle_to_matrix
 from handmvnet.handmodel.synthetic import synthetic_mano_arrays
-from handmvnet.skeleton import MANO16_PARENTS, MANO16_TO_MANO21, MANO_FINGERTIP_VERTS, TIPS
+from handmvnet.skeleton import MANO16_TO_MANO21, MANO_FINGERTIP_VERTS, TIPS
 
 
 def _fake_chumpy():
@@ -136,13 +136,7 @@ def reference_mano(a, pose_aa, betas, trans):
     J = a["J_regressor"] @ v
     feat = (R[1:] - np.eye(3)).ravel()
     v = v + a["posedirs"] @ feat
-    G = [None] * 16
-    for k in range(16):
-        L = np.eye(4)
-        L[:3, :3] = R[k]
-        p = MANO16_PARENTS[k]
-        L[:3, 3] = J[k] - (J[p] if p >= 0 else 0)
-        G[k] = L if p < 0 else G[p] @ L
+    G = reference_chain(J, R)
     out = np.zeros_like(v)
     for k in range(16):
         A = G[k].copy()
