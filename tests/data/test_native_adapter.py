@@ -75,3 +75,23 @@ def test_native_missing_sample(tmp_path):
     with pytest.raises(DatasetError) as e:
         build_dataset("native", root, "train")
     assert "000009" in str(e.value)
+
+
+def test_native_visibility_means_inside_the_image(tmp_path):
+    """The native flag 'seen' (not occluded) becomes joints_seen; joints_vis is 'label inside the image'."""
+    root = tmp_path / "nat"
+    write_native(root, n=1, v=3)
+    labels = root / "samples" / "000000" / "labels.npz"
+    lab = dict(np.load(labels))
+    seen = np.ones((3, 21), np.uint8)
+    seen[0, 5] = 0  # hidden behind the hand, but inside the image
+    j2d = lab["joints_2d"].copy()
+    j2d[1, 8] = (-3.0, 40.0)  # outside the image (labels may lie outside)
+    j2d[2, 20] = (50.0, 119.6)  # just below the last pixel row (H = 120)
+    lab.update(joints_vis=seen, joints_2d=j2d)
+    np.savez(labels, **lab)
+    s = build_dataset("native", root, None).get_raw(0)
+    expect = np.ones((3, 21), np.float32)
+    expect[1, 8] = expect[2, 20] = 0
+    np.testing.assert_array_equal(s["joints_vis"], expect)
+    np.testing.assert_array_equal(s["joints_seen"], seen.astype(np.float32))

@@ -4,6 +4,13 @@ Wraps the raw reader of :mod:`handmvnet.data.native` (world frame) and re-bases 
 0: ``cam_from_ref[v] = cam_from_world[v] @ inv(cam_from_world[0])``, ``joints_ref = cam_from_world[0]
 · joints_world`` (vertices likewise). Splits come from ``splits.json``; without one, every sample is
 in every split.
+
+Visibility: the native ``joints_vis`` says whether a joint is *seen* (not hidden behind an object or
+the hand; docs/native_format.md). The schema's ``joints_vis`` means "labelled and inside the image"
+(as DexYCB's and HO3D's adapters give it), which is what 2D supervision wants: a network must place
+an occluded joint too, for feature sampling and for triangulation. So the adapter gives
+``joints_vis`` = inside the image and in front of the camera, and passes the native flag on as
+``joints_seen``.
 """
 
 from __future__ import annotations
@@ -21,6 +28,21 @@ from .base import MultiViewDataset, apply_rigid, invert_rigid
 SPLITS = ("train", "val", "test")
 
 
+def labelled_inside(raw: dict[str, Any]) -> np.ndarray:
+    """(V, 21) float32: 1 where a joint is in front of the camera and its 2D label inside the image
+    (``[-0.5, W - 0.5] × [-0.5, H - 0.5]``, the pixel-centre convention)."""
+    j2d = np.asarray(raw["joints_2d"], np.float64)
+    pts_cam = apply_rigid(np.asarray(raw["cam_from_world"], np.float64), raw["joints_world"][None])
+    ok = np.isfinite(j2d).all(-1) & (pts_cam[..., 2] > 0)
+    size = raw.get("image_size")
+    if size is None and raw.get("images") is not None and all(im is not None for im in raw["images"]):
+        size = [[im.shape[1], im.shape[0]] for im in raw["images"]]
+    if size is not None:
+        wh = np.asarray(size, np.float64)[:, None]  # (V, 1, 2)
+        ok &= ((j2d >= -0.5) & (j2d <= wh - 0.5)).all(-1)
+    return ok.astype(np.float32)
+
+
 def rebase_native(raw: dict[str, Any]) -> dict[str, Any]:
     """A raw native sample (world frame) → the schema's raw sample (view-0 frame)."""
     cam_from_world = np.asarray(raw["cam_from_world"], np.float64)
@@ -33,7 +55,8 @@ def rebase_native(raw: dict[str, Any]) -> dict[str, Any]:
         "dist": np.asarray(raw["dist"], np.float32),
         "cam_from_ref": cam_from_ref.astype(np.float32),
         "joints_2d": np.asarray(raw["joints_2d"], np.float32),
-        "joints_vis": np.asarray(raw["joints_vis"], np.float32),
+        "joints_vis": labelled_inside(raw),
+        "joints_seen": np.asarray(raw["joints_vis"], np.float32),
         "joints_ref": apply_rigid(ref_from_world, raw["joints_world"]).astype(np.float32),
         "view_names": list(raw.get("view_names", [])),
         "image_paths": list(raw.get("image_paths", [])),

@@ -24,6 +24,8 @@ optional:
 ``mano_betas``     (10,) float32            MANO shape
 ``boxes``          (V, 4) float32           crop boxes given by the source, xyxy full-image px
 ``view_names``     list of V str            camera serials / names
+``joints_seen``    (V, J) float32           1 = not hidden behind an object or the hand (sources that
+                                            know it: native / synthetic); never used by the losses
 =================  =======================  ===========================================================
 
 The global rotation in ``mano_pose`` (its first 3 numbers) is expressed in the view-0 camera frame.
@@ -65,7 +67,7 @@ from ..skeleton import NUM_JOINTS
 #: Per-view keys of a raw sample (indexed together by view selection).
 PER_VIEW_KEYS: tuple[str, ...] = (
     "images", "intrinsics", "dist", "cam_from_ref", "joints_2d", "joints_vis", "boxes", "view_names",
-    "image_paths",
+    "image_paths", "joints_seen",
 )  # fmt: skip
 
 #: Keys every raw sample must have.
