@@ -104,6 +104,20 @@ def test_every_parameter_gets_a_gradient():
         assert torch.isfinite(value).all()
 
 
+@pytest.mark.parametrize("detach", [False, True])
+def test_detach_points_keeps_the_3d_loss_off_the_2d_head(detach):
+    """With sampler.detach_points the 3D output's gradient reaches the backbone, not the 2D head."""
+    torch.manual_seed(0)
+    model = handmvnet.build_model(tiny_config(**{"sampler.detach_points": detach}))
+    model.train()
+    out = model(**make_inputs(2, 3))
+    out.joints.pow(2).sum().backward()
+    head_grad = sum(float(p.grad.abs().sum()) for p in model.head.conv2.parameters() if p.grad is not None)
+    trunk_grad = sum(float(p.grad.abs().sum()) for p in model.backbone.parameters() if p.grad is not None)
+    assert trunk_grad > 0
+    assert (head_grad == 0) == detach
+
+
 def test_batch_items_are_independent(tiny):
     inp = make_inputs(3, 4)
     with torch.no_grad():

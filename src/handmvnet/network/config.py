@@ -58,12 +58,15 @@ class SamplerConfig:
     """Point feature sampler: per backbone level, 1×1 conv C→c, BN, ReLU, then bilinear sampling.
 
     ``levels``: the backbone levels sampled (null: all). ``channels``: output channels per level
-    (null: ``ratio`` × the level's channels).
+    (null: ``ratio`` × the level's channels). ``detach_points``: sample at the 2D joints without
+    letting the 3D losses move them (the gradient reaches the features, not the sampling positions or
+    the joint PE); off in the paper's network, where the 3D losses also pull on the 2D head.
     """
 
     levels: list[int] | None = None
     channels: list[int] | None = None
     ratio: float = 0.5
+    detach_points: bool = False
 
 
 @dataclass

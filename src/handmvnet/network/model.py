@@ -162,10 +162,11 @@ class HandMvNet(nn.Module):
         logits = self.head(feats[self.head_level])  # (B·V, J, h, h)
         hm = logits.shape[-1]
         pts_hm = self.softargmax(logits)  # (B·V, J, 2) cells, fp32
-        feat = self.sampler(feats, pts_hm, hm)  # (B·V, J, C)
+        pts_in = pts_hm.detach() if self.config.sampler.detach_points else pts_hm
+        feat = self.sampler(feats, pts_in, hm)  # (B·V, J, C)
         parts = [feat]
         if self.config.fusion.joint_pe:
-            parts.append(pts_hm.to(feat.dtype))
+            parts.append(pts_in.to(feat.dtype))
         if self.config.use_camera:
             pe_crop = crop_encoding(boxes.float(), intrinsics.float()).reshape(b * v, 1, 10)
             parts.append(pe_crop.expand(-1, nj, -1).to(feat.dtype))
