@@ -3,12 +3,12 @@
 # evaluate it on the held-out test split (with the DLT baseline of the model's own 2D joints).
 #
 #   scripts/quickstart.sh [DATA_DIR] [RUNS_DIR]          (defaults: data/synth_quickstart, runs)
-# Environment: SAMPLES (2000), WORKERS (2), PY (python of the environment with handmvnet installed),
+# Environment: SAMPLES (3000), WORKERS (2), PY (python of the environment with handmvnet installed),
 #              EXTRA (more 'key=value' overrides for training, e.g. "trainer.max_time=00:00:05:00").
 set -euo pipefail
 DATA=${1:-data/synth_quickstart}
 RUNS=${2:-runs}
-SAMPLES=${SAMPLES:-2000}
+SAMPLES=${SAMPLES:-3000}
 WORKERS=${WORKERS:-2}
 PY=${PY:-python}
 CONFIG=$("$PY" -c "import importlib.resources as r; print(r.files('handmvnet') / 'configs' / 'quickstart_synth.yaml')")
