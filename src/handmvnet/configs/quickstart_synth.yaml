@@ -28,7 +28,8 @@ data:
   val_batch_size: 16
   num_workers: 1
   # no photometric augmentation: the renderer already randomises exposure, white balance, blur, noise
-  # and JPEG quality, and the augmentation costs more CPU than the network's step on 64 px crops
+  # and JPEG quality, and the default augmentation (made for 256 px crops) slows learning at 64 px:
+  # measured at step 1800, val MPJPE 46.0 mm / 2D L1 6.66 px with it, 44.5 / 5.95 without
   augment: false
   limit_val_samples: 96   # keeps each validation to a few seconds
 # the paper's weights (10 heatmap, 1 2D, 1 3D in mm, 1 G2D, 0.5 P2D); 3D compared after subtracting the
