@@ -8,11 +8,12 @@ name: quickstart_synth
 # features), with wider tokens and decoder: 0.40 M parameters. With no pretrained weights the budget is
 # what limits it, and a step costs a third of the layer2 trunk's while learning about as much per step
 # (measured: 5-minute runs reach val MPJPE 44.3 mm with layer1 vs 52.3 mm with layer2).
-# softargmax_beta 40: with the paper's MSE on heatmap *logits* (targets peak at up to 0.73 here) a temperature
-# of 1 leaves the softmax nearly flat and the 2D joints collapse to the crop centre.
-# Measured, full 15-minute runs (300 test samples): this config 35.9 mm MPJPE_rel / 27.9 PA (DLT of its
-# 2D 41.6 / 33.9); with model_overrides.sampler.detach_points true (the 3D losses no longer move the 2D
-# joints) the 2D gets better (DLT 39.6 / 31.7) but the network's 3D does not (36.3 / 28.3).
+# softargmax_beta 40: with the paper's MSE on heatmap *logits* (targets peak at up to 0.73 here) a
+# temperature of 1 leaves the softmax nearly flat and the 2D joints collapse to the crop centre.
+# Measured, full 15-minute runs (300 test samples, MPJPE_rel / PA-MPJPE mm; DLT of the model's 2D):
+#   this config (2D weight 5)                 35.9 / 27.8   DLT 39.0 / 31.9
+#   the paper's 2D weight 1                   35.9 / 27.9   DLT 41.6 / 33.9
+#   weight 1 + sampler.detach_points: true    36.3 / 28.3   DLT 39.6 / 31.7
 model: cpu_tiny
 model_overrides:
   backbone: {last_layer: 1, stride1_last: false}
@@ -32,11 +33,13 @@ data:
   # measured at step 1800, val MPJPE 46.0 mm / 2D L1 6.66 px with it, 44.5 / 5.95 without
   augment: false
   limit_val_samples: 96   # keeps each validation to a few seconds
-# the paper's weights (10 heatmap, 1 2D, 1 3D in mm, 1 G2D, 0.5 P2D); 3D compared after subtracting the
-# predicted wrist (as MPJPE_rel is), so a short run does not spend its steps pinning the wrist at 0
-loss: {recenter: true}
+# the paper's weights (10 heatmap, 1 3D in mm, 1 G2D, 0.5 P2D) but 5 on the 2D L1: from random weights
+# the 3D losses otherwise outweigh the 2D head (at step 1800: val 2D L1 5.42 px vs 5.95, MPJPE 42.0 mm vs
+# 44.5), and better 2D joints make better triangulation and box tracking. 3D compared after subtracting
+# the predicted wrist (as MPJPE_rel is), so a short run does not spend its steps pinning the wrist at 0
+loss: {recenter: true, joints_2d: 5.0}
 optim: {lr: 1.0e-3, weight_decay: 0.05}   # 10x the paper's lr: a 15-minute budget, not 100 epochs
-schedule: {milestones: [4500, 5400], gamma: 0.3, interval: step}   # ~5800 steps fit in 15 min on 2 quiet cores
+schedule: {milestones: [4500, 5400], gamma: 0.3, interval: step}   # ~6100 steps fit in 15 min on 2 quiet cores
 trainer:
   accelerator: cpu
   devices: 1
