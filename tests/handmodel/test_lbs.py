@@ -8,7 +8,7 @@ import torch
 from _handmodel_poses import reference_chain
 
 from handmvnet.handmodel import load_hand_model
-from handmvnet.handmodel.lbs import blend, blend_fixed, blend_grouped, skinning_groups, skinning_points
+from handmvnet.handmodel.lbs import blend, blend_grouped, skinning_groups, skinning_points
 from handmvnet.handmodel.rotations import axis_angle_to_matrix
 from handmvnet.skeleton import MANO16_TO_MANO21, PARENTS
 
@@ -68,14 +68,30 @@ def test_fixed_and_per_hand_blends_agree(model):
     g = torch.Generator().manual_seed(1)
     T = torch.randn(4, 16, 3, 4, generator=g, dtype=torch.float64)
     v, w = model.template_vertices, model.skin_weights
-    a = blend_fixed(skinning_points(v, w), T)
     b = blend(v[None].expand(4, -1, -1), w, T)
     c = blend_grouped(model._skin_groups(torch.float64), T, model.num_vertices)
-    np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-12)
     np.testing.assert_allclose(c.numpy(), b.numpy(), atol=1e-12)
     # The template is stored sorted into six groups of at most 6 joints each.
     groups = skinning_groups(w)
     assert len(groups) <= 6 and all(len(js) <= 6 for _, _, js in groups)
+
+
+def test_grouped_blend_falls_back_to_all_joints():
+    # Vertices whose weights leave every joint set are skinned with all 16 joints, not truncated.
+    g = torch.Generator().manual_seed(2)
+    w = torch.zeros(7, 16, dtype=torch.float64)
+    w[:3, [0, 2, 3]] = 1 / 3  # index finger chain + root: group 1
+    w[3:5] = torch.rand(2, 16, generator=g, dtype=torch.float64)  # dense: no group
+    w[5:, [0, 13]] = 0.5  # palm + thumb knuckle: group 0
+    groups = skinning_groups(w)
+    assert [(a, b) for a, b, _ in groups] == [(0, 3), (3, 5), (5, 7)]
+    assert groups[0][2] == (0, 1, 2, 3) and groups[1][2] == tuple(range(16)) and len(groups[2][2]) == 6
+    v = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    pts = skinning_points(v, w).reshape(7, 16, 4)
+    packed = [(a, b, js, pts[a:b, list(js)].reshape(b - a, -1)) for a, b, js in groups]
+    T = torch.randn(2, 16, 3, 4, generator=g, dtype=torch.float64)
+    want = blend(v[None].expand(2, -1, -1), w, T)
+    np.testing.assert_allclose(blend_grouped(packed, T, 7).numpy(), want.numpy(), atol=1e-12)
 
 
 def test_bone_scale_sets_bone_lengths_and_batch_items_are_independent(model):

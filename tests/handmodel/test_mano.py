@@ -158,6 +158,10 @@ def test_matches_reference_mano_with_betas_pose_blend_shapes_and_translation(man
     ref_v, ref_j = reference_mano(arrays, pose, betas, trans)
     np.testing.assert_allclose(out.vertices[0].numpy(), ref_v, atol=1e-6)
     np.testing.assert_allclose(out.joints[0].numpy(), ref_j, atol=1e-6)
+    # pose_offsets is MANO's posedirs · vec(R_1..15 − I), per vertex
+    R = mano.rotations_from_axis_angle(torch.from_numpy(pose)[None])
+    feat = (R[0, 1:] - torch.eye(3, dtype=R.dtype)).reshape(-1).numpy()
+    np.testing.assert_allclose(mano.pose_offsets(R)[0].numpy(), arrays["posedirs"] @ feat, atol=1e-9)
 
 
 def test_axis_angle_pca_and_flat_hand_mean(mano, arrays):

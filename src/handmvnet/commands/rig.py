@@ -13,7 +13,8 @@ DESCRIPTION = (
 )
 
 
-def _units(text: str) -> str | float:
+def parse_units(text: str) -> str | float:
+    """A ``--units`` value: a number (metres per file unit) or a unit name (m, cm, mm)."""
     try:
         return float(text)
     except ValueError:
@@ -25,19 +26,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     units_help = "unit of the file's translations: m (default), cm, mm, or metres per unit"
     show = sub.add_parser("show", help="print the cameras of a rig file")
     show.add_argument("file", metavar="FILE")
-    show.add_argument("--units", type=_units, default="m", help=units_help)
+    show.add_argument("--units", type=parse_units, default="m", help=units_help)
     conv = sub.add_parser("convert", help="convert a rig file (e.g. aniposelib TOML → JSON / YAML)")
     conv.add_argument("input", metavar="IN")
     conv.add_argument("output", metavar="OUT", help="output file; its extension picks the format")
-    conv.add_argument("--units", type=_units, default="m", help="input " + units_help)
-    conv.add_argument("--out-units", type=_units, default="m", help="output " + units_help)
+    conv.add_argument("--units", type=parse_units, default="m", help="input " + units_help)
+    conv.add_argument("--out-units", type=parse_units, default="m", help="output " + units_help)
     conv.add_argument("--ref", default=None, metavar="CAM",
                       help="re-base so this camera (name or index) is the world frame")
     conv.add_argument("--cameras", default=None, metavar="A,B,...",
                       help="keep only these cameras (comma-separated names or indices), in this order")
     check = sub.add_parser("check", help="validate a rig file; exit 0 when it is usable")
     check.add_argument("file", metavar="FILE")
-    check.add_argument("--units", type=_units, default="m", help=units_help)
+    check.add_argument("--units", type=parse_units, default="m", help=units_help)
 
 
 def _key(text: str) -> int | str:

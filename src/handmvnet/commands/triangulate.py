@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .rig import _units
+from .rig import parse_units
 
 NAME = "triangulate"
 HELP = "triangulate multi-view 2D keypoints with a camera rig"
@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", required=True, metavar="R", help="rig file (.json, .yaml, .toml)")
     p.add_argument("--points", required=True, metavar="P.npz", help="2D points (.npz)")
     p.add_argument("--out", required=True, metavar="O.npz", help="output .npz")
-    p.add_argument("--units", type=_units, default="m",
+    p.add_argument("--units", type=parse_units, default="m",
                    help="unit of the rig file's translations: m (default), cm, mm or metres per unit")
     p.add_argument("--method", choices=["dlt", "ransac"], default="dlt",
                    help="dlt: weighted linear; ransac: best view pair by inliers, then DLT on the inliers")

@@ -76,8 +76,7 @@ class HandModel(nn.Module):
         B = bone_scale.shape[0]
         model_rest = model_rest.expand(B, NUM_JOINTS, 3)
         bones = bone_scale[..., None] * (model_rest[:, 1:] - model_rest[:, list(PARENTS[1:])])  # (B, 20, 3)
-        chains = model_rest[:, :1, None] + bones.reshape(B, 5, 4, 3).cumsum(2)  # bones are finger-major
-        return torch.cat([model_rest[:, :1], chains.reshape(B, 20, 3)], 1)
+        return lbs.chain_joints(model_rest[:, 0], bones)
 
     # -- forward -----------------------------------------------------------------------------------
     def forward(self, rotations: torch.Tensor, translation: torch.Tensor | None = None,

@@ -12,11 +12,13 @@ A hand is posed in three steps:
    ``G_k S_k (v − X⁰_k) + P_k``, where ``S_k`` (3×3) reshapes the model's rest bone (``X⁰``) into the
    wanted rest bone (``X``): a rotation onto the new bone direction times a scale along the bone
    and a common scale across it. With ``X = X⁰`` and identity rotations every transform is the identity.
-3. Blending (:func:`blend_fixed` / :func:`blend`): ``v' = Σ_k w_vk T_k v`` (Eq. of LBS).
+3. Blending (:func:`blend_grouped` for a shared rest mesh, :func:`blend` per hand):
+   ``v' = Σ_k w_vk T_k v`` (Eq. of LBS).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..skeleton import MANO16_PARENTS, MANO16_TO_MANO21, NUM_JOINTS, PARENTS
@@ -56,8 +58,16 @@ def forward_kinematics(rotations: torch.Tensor, rest_joints: torch.Tensor
     # finger chain (bones 1..20 are finger-major: 4 per finger).
     bones = rest[:, 1:] - rest[:, _PARENTS_1]  # (B, 20, 3)
     posed_bones = (G[:, _BONE_OWNERS] @ bones[..., None])[..., 0]  # (B, 20, 3)
-    chains = rest[:, :1, None] + posed_bones.reshape(B, 5, 4, 3).cumsum(2)  # (B, 5, 4, 3)
-    return G, torch.cat([rest[:, :1], chains.reshape(B, 20, 3)], 1)
+    return G, chain_joints(rest[:, 0], posed_bones)
+
+
+def chain_joints(wrist: torch.Tensor, bones: torch.Tensor) -> torch.Tensor:
+    """(B, 21, 3) MANO21 joints from the wrist (B, 3) and the 20 bone vectors (B, 20, 3) in child order
+    1..20 (:data:`handmvnet.skeleton.BONES`): finger-major, 4 per finger, so each finger's joints are a
+    cumulative sum from the wrist."""
+    B = bones.shape[0]
+    chains = wrist[:, None, None] + bones.reshape(B, 5, 4, 3).cumsum(2)  # (B, 5, 4, 3)
+    return torch.cat([wrist[:, None], chains.reshape(B, 20, 3)], 1)
 
 
 #: Concatenated level order (0, 1, 4, 7, 10, 13, 2, ...) → MANO16 order.
@@ -65,6 +75,8 @@ _LEVEL_ORDER_INV: list[int] = [[j for lv in LEVELS for j in lv].index(k) for k i
 _PARENTS_1: list[int] = list(PARENTS[1:])
 assert all(MANO16_PARENTS[c] == p for lo, hi in zip(LEVELS[1:], LEVELS[2:]) for p, c in zip(lo, hi))
 _BONE_OWNERS: list[int] = list(_BONE_OWNER16[1:])
+assert all(PARENTS[1 + 4 * f] == 0 and all(PARENTS[c] == c - 1 for c in range(2 + 4 * f, 5 + 4 * f))
+           for f in range(5))  # the finger-major layout chain_joints relies on
 
 
 def shape_matrices(model_rest: torch.Tensor, rest: torch.Tensor, min_scale: float = 0.25,
@@ -117,19 +129,6 @@ def bone_transforms(world_rot: torch.Tensor, posed_joints: torch.Tensor, model_r
     return torch.cat([A, t[..., None]], -1)
 
 
-def blend_fixed(points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3) skinned vertices of a shared rest mesh.
-
-    ``points`` (N, 16·4): the precomputed products ``w_vk · [v, 1]`` (see :func:`skinning_points`),
-    ``transforms`` (B, 16, 3, 4). One GEMM ``(N, 64) @ (64, 3B)`` and no (B, N, 12) intermediate; the
-    result is a (B, N, 3) view of the (N, B, 3) product (call ``.contiguous()`` if you need one).
-    """
-    B = transforms.shape[0]
-    t = transforms.permute(1, 3, 0, 2).reshape(64, B * 3)  # (16·4, B·3)
-    out = points @ t  # (N, B*3)
-    return out.reshape(-1, B, 3).permute(1, 0, 2)
-
-
 #: Joint sets a vertex's weights may fall in (palm + knuckles, then each finger chain + root, in
 #: MANO16 finger order); vertices sorted by set give a handful of contiguous skinning groups.
 GROUP_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
@@ -137,28 +136,36 @@ GROUP_JOINTS: tuple[tuple[int, ...], ...] = ((0, 1, 4, 7, 10, 13),) + tuple(
 )
 
 
+def vertex_groups(weights) -> np.ndarray:
+    """(N,) index into :data:`GROUP_JOINTS` of the first joint set holding all of a vertex's non-zero
+    weights (N, 16) (tensor or array); ``len(GROUP_JOINTS)`` when none does."""
+    nz = (weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor) else np.asarray(weights)) > 0
+    ids = np.full(len(nz), len(GROUP_JOINTS))
+    for g in reversed(range(len(GROUP_JOINTS))):  # reversed: the first fitting set wins
+        outside = np.ones(nz.shape[1], bool)
+        outside[list(GROUP_JOINTS[g])] = False
+        ids[~(nz & outside).any(1)] = g
+    return ids
+
+
 def skinning_groups(weights: torch.Tensor) -> list[tuple[int, int, tuple[int, ...]]]:
     """Runs ``(start, end, joints)`` of consecutive vertices whose non-zero weights (N, 16) all lie in
     one of :data:`GROUP_JOINTS` (else in all 16 joints)."""
-    ids = []
-    for row in (weights > 0).cpu().tolist():
-        nz = {k for k, on in enumerate(row) if on}
-        ids.append(next((g for g, js in enumerate(GROUP_JOINTS) if nz <= set(js)), len(GROUP_JOINTS)))
-    runs, start = [], 0
-    for i in range(1, len(ids) + 1):
-        if i == len(ids) or ids[i] != ids[start]:
-            g = ids[start]
-            runs.append((start, i, GROUP_JOINTS[g] if g < len(GROUP_JOINTS) else tuple(range(16))))
-            start = i
-    return runs
+    ids = vertex_groups(weights)
+    cuts = [0, *(np.nonzero(ids[1:] != ids[:-1])[0] + 1).tolist(), len(ids)]
+    return [(a, b, GROUP_JOINTS[ids[a]] if ids[a] < len(GROUP_JOINTS) else tuple(range(16)))
+            for a, b in zip(cuts[:-1], cuts[1:])]
 
 
 def blend_grouped(groups: list[tuple[int, int, tuple[int, ...], torch.Tensor]], transforms: torch.Tensor,
                   num_vertices: int) -> torch.Tensor:
-    """:func:`blend_fixed` one vertex group at a time: ``groups`` holds ``(start, end, joints, points)``
-    with ``points`` (end − start, 4·len(joints)) the products ``w_vk · [v, 1]`` of those vertices and
-    joints. Same result when no weight falls outside its group, with 4–6 joints per vertex instead of
-    16 in the GEMMs. Returns a (B, N, 3) view of an (N, B, 3) tensor.
+    """(B, N, 3) skinned vertices of a shared rest mesh, one vertex group at a time.
+
+    ``groups`` holds ``(start, end, joints, points)`` (see :func:`skinning_groups`) with ``points``
+    (end − start, 4·len(joints)) the products ``w_vk · [v, 1]`` (:func:`skinning_points`) of those
+    vertices and joints; ``transforms`` (B, 16, 3, 4). One GEMM ``(n, 4·j) @ (4·j, 3B)`` per group, with
+    4–6 joints per vertex instead of 16, and no (B, N, 12) intermediate. Returns a (B, N, 3) view of an
+    (N, B, 3) tensor (call ``.contiguous()`` if you need one).
     """
     B = transforms.shape[0]
     t = transforms.permute(1, 3, 0, 2).reshape(16, 4, B * 3)  # (16, 4, B·3)

@@ -144,7 +144,8 @@ def read_mano_pickle(path: str | Path) -> dict[str, Any]:
 class ManoModel(HandModel):
     """MANO as a torch module (from the user's own pickle); see the module docstring for the model.
 
-    Extra buffers: ``shapedirs`` (N, 3, S), ``posedirs`` (N·3, 135), ``J_regressor`` (16, N),
+    Extra buffers: ``template_cf`` (3, N), ``shapedirs_cf`` (3·N, S) and ``posedirs_cf`` (3·N, 135) (rows
+    ordered (xyz, vertex)), ``joint_shapedirs`` (21, 3, S), ``J_regressor`` (16, N),
     ``hands_components`` (45, 45), ``hands_mean`` (45,). Fingertip joints are vertices.
     """
 
@@ -162,12 +163,10 @@ class ManoModel(HandModel):
         super().__init__(v, torch.as_tensor(data["f"]), torch.as_tensor(data["weights"], dtype=torch.float32),
                          joints, side)
         self.register_buffer("J_regressor", jreg, persistent=False)
-        self.register_buffer("shapedirs", shapedirs, persistent=False)
         n, S = v.shape[0], shapedirs.shape[-1]
         posedirs = torch.as_tensor(data["posedirs"], dtype=torch.float32)  # (N, 3, 135)
-        self.register_buffer("posedirs", posedirs.reshape(n * 3, 135), persistent=False)
-        # Channel-first copies for the batched path (rows ordered (xyz, vertex)), and the rest joints'
-        # own shape directions (joints are linear in the betas).
+        # Blend shapes stored channel first for the batched path (rows ordered (xyz, vertex)), and the
+        # rest joints' own shape directions (joints are linear in the betas).
         self.register_buffer("template_cf", v.T.contiguous(), persistent=False)
         self.register_buffer("shapedirs_cf", shapedirs.permute(1, 0, 2).reshape(3 * n, S).contiguous(),
                              persistent=False)
@@ -194,7 +193,7 @@ class ManoModel(HandModel):
 
     @property
     def num_betas(self) -> int:
-        return int(self.shapedirs.shape[-1])
+        return int(self.shapedirs_cf.shape[-1])
 
     # -- shape ---------------------------------------------------------------------------------------
     @staticmethod
@@ -229,7 +228,8 @@ class ManoModel(HandModel):
     def pose_offsets(self, rotations: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) MANO's pose-corrective offsets ``posedirs · vec(R_1..15 − I)``."""
         feat = pose_features(rotations)  # (B, 135)
-        return (feat @ self.posedirs.to(feat.dtype).T).reshape(rotations.shape[0], -1, 3)
+        offsets = feat @ self.posedirs_cf.to(feat.dtype).T  # (B, 3N), rows (xyz, vertex)
+        return offsets.view(-1, 3, self.num_vertices).transpose(1, 2)
 
     def fit_betas(self, joints: torch.Tensor, iterations: int = 3) -> torch.Tensor:
         """(B, S) betas whose rest bone lengths best match those of ``joints`` (B, 21, 3) metres.

@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..skeleton import FINGERS, MANO16_TO_MANO21, NUM_JOINTS
-from .lbs import GROUP_JOINTS
+from .lbs import GROUP_JOINTS, vertex_groups
 
 #: Grid step (m) of the polygonisation: about 4,000 vertices.
 GRID_STEP = 0.0036
@@ -356,9 +356,7 @@ def _right_template() -> Template:
     weights = _skin_weights(verts, faces)
     # Store the vertices sorted by skinning group (palm, then each finger) so that skinning runs one
     # small GEMM per group (handmvnet.handmodel.lbs.blend_grouped).
-    group = np.array([next(g for g, js in enumerate(REGION_JOINTS) if set(np.nonzero(w)[0]) <= set(js))
-                      for w in weights])
-    order = np.argsort(group, kind="stable")
+    order = np.argsort(vertex_groups(weights), kind="stable")
     inverse = np.empty_like(order)
     inverse[order] = np.arange(len(order))
     verts, weights, faces = verts[order], weights[order], inverse[faces]
