@@ -9,6 +9,14 @@ import torch  # noqa: E402
 
 torch.set_num_threads(2)
 
+# Load triton's native library before any test opens a Mesa EGL context (handmvnet.synth renders in
+# process): importing it afterwards (torch.compile, inductor) segfaults in the extension loader, so a
+# selection such as `pytest tests/synth tests/network` crashed while the full suite's order did not.
+try:
+    import triton  # noqa: E402, F401
+except ImportError:  # triton is optional (not on every platform)
+    pass
+
 
 @pytest.fixture
 def rng() -> np.random.Generator:
