@@ -118,6 +118,10 @@ def test_train_command_checkpoints_load_and_fuse(tmp_path, one_thread):
     assert rc == 0
     run = next((tmp_path / "runs").iterdir())
     assert (run / "config.yaml").read_text().startswith("task: keypoint_fusion")
+    # the shipped schedule is on fractions of the budget (here max_steps 6): stages at 40 % and 60 %
+    log = (run / "train.log").read_text()
+    for stage, step in (("stage 2/3", 3), ("stage 3/3", 4)):  # the first steps with step / 6 >= 0.4, 0.6
+        assert f"lr schedule: {stage} at step {step} " in log, (stage, log)
     for name in ("last.ckpt", "last.pt", "best.ckpt"):
         model = load_model(run / "checkpoints" / name)
         assert isinstance(model, KeypointFusionNet) and model.config.width == 16

@@ -14,7 +14,7 @@ import torch
 from _synthfix import TINY, make_synth
 from handmvnet.errors import ConfigError
 from handmvnet.training.callbacks import StopAtStep
-from handmvnet.training.config import ScheduleConfig, TrainerConfig, _check_schedule, budget_seconds
+from handmvnet.training.config import ScheduleConfig, TrainerConfig, budget_seconds, check_schedule
 from handmvnet.training.run import fit, prepare_run
 from handmvnet.training.schedule import lr_factor, stage_of
 
@@ -138,7 +138,7 @@ def test_step_budgets(synth, tmp_path, schedule):
 ])  # fmt: skip
 def test_bad_schedules_are_one_line(schedule, trainer, words):
     with pytest.raises(ConfigError) as e:
-        _check_schedule(ScheduleConfig(**schedule), TrainerConfig(**trainer), "c.yaml")
+        check_schedule(ScheduleConfig(**schedule), TrainerConfig(**trainer), "c.yaml")
     assert words in str(e.value) and "\n" not in str(e.value) and str(e.value).startswith("c.yaml: ")
 
 
@@ -156,3 +156,5 @@ def test_quickstart_config_schedules_by_fractions_with_view_dropout(tmp_path):
     assert cfg.schedule.warmup_frac == 0.02 and cfg.trainer.max_time == "00:00:15:00"
     vd = cfg.data.view_dropout
     assert vd.enabled and vd.min_views == 2 and 0 < vd.prob < 1
+    # the full rig for the last learning-rate stage
+    assert vd.supervise_dropped and vd.until_frac == cfg.schedule.milestones_frac[-1]

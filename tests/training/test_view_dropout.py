@@ -1,12 +1,14 @@
 """View dropout: never below the minimum, the reference always kept, cameras / boxes / labels / heatmaps
 aligned with the kept views (also with a random reference view), a masked view changes nothing of the
-model's output or losses when it is also absent from the input, and a resumed run with dropout is
-exact."""
+model's output or losses when it is also absent from the input, a dropped view is hidden from the fusion
+but still supervised, dropout stops at ``until_frac`` of a mocked clock, and a resumed run with dropout
+is exact."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
@@ -79,7 +81,8 @@ def test_kept_views_stay_aligned_with_a_random_reference(synth):
         raw = raw_ds.get_raw(index)
         for epoch in range(3):
             s = split[(index, epoch)]
-            mask = s["view_mask"].numpy()
+            assert bool(s["view_mask"].all())  # supervise_dropped: every view keeps its labels
+            mask = s["fusion_mask"].numpy()
             assert mask[0] and mask.sum() >= 2 and s["images"].shape[0] == 4  # masked, not removed
             src = [_match_view(s["intrinsics"][i].numpy(), np.asarray(raw["intrinsics"])) for i in range(4)]
             assert sorted(src) == [0, 1, 2, 3]
@@ -115,7 +118,7 @@ def test_dropout_leaves_the_augmentation_of_the_kept_views_unchanged(synth):
     raw = build_split(on, "train")
     a = SeededSplit(raw, build_transform(on, True, SPEC), seed=3)[(2, 1)]
     b = SeededSplit(raw, build_transform(off, True, SPEC), seed=3)[(2, 1)]
-    assert 2 <= int(a["view_mask"].sum()) <= 3 and bool(b["view_mask"].all())
+    assert 2 <= int(a["fusion_mask"].sum()) <= 3 and bool(b["view_mask"].all()) and "fusion_mask" not in b
     torch.testing.assert_close(a["images"], b["images"], rtol=0, atol=0)  # the same draws, bit for bit
 
 
@@ -142,10 +145,13 @@ def test_a_masked_view_changes_nothing_when_absent_from_the_input(synth):
     mc = resolve_model_config("cpu_tiny", {"root": {"branch": True}})
     torch.manual_seed(0)
     module = HandMvNetModule(mc, TrainConfig(loss=LossConfig(reprojection=True))).eval()
-    cfg = DataConfig(root=synth, augment=False, view_dropout=ViewDropout(True, 2, prob=1.0))
+    # supervise_dropped off: view_mask is the dropout's mask, views that are really missing
+    cfg = DataConfig(root=synth, augment=False,
+                     view_dropout=ViewDropout(True, 2, prob=1.0, supervise_dropped=False))
     split = SeededSplit(build_split(cfg, "train"), build_transform(cfg, True, module.model.input_spec), 1)
     batch = collate_multiview([split[(i, 0)] for i in range(5)])
     assert not bool(batch["view_mask"].all())
+    assert torch.equal(batch["fusion_mask"], batch["view_mask"])
     noisy = dict(batch, images=batch["images"].clone())
     noisy["images"][~batch["view_mask"]] = torch.randn_like(noisy["images"][~batch["view_mask"]]) * 3
     with torch.no_grad():
@@ -183,3 +189,106 @@ def test_resume_mid_epoch_with_view_dropout_is_exact(synth, tmp_path):
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=1e-6, msg=k)
     w = next(k for k in a if k.startswith("decoder."))
     assert (stopped["state_dict"]["model." + w] - a[w]).abs().max() > 1e-6  # the comparison can fail
+
+
+# ------------------------------------------------------------------------------------------------
+# a dropped view is hidden from the fusion, not from the losses; dropout stops at until_frac
+
+
+def _dropped_image_grad(synth: Path, supervise: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(fusion_mask, |d loss / d image| per view) of one training batch with every sample losing a view."""
+    from handmvnet.data.transforms import collate_multiview
+    from handmvnet.training.config import LossConfig, TrainConfig
+    from handmvnet.training.losses import compute_losses
+    from handmvnet.training.module import HandMvNetModule
+    from handmvnet.training.run import resolve_model_config
+
+    vd = ViewDropout(True, 2, prob=1.0, supervise_dropped=supervise)
+    torch.manual_seed(0)
+    train_cfg = TrainConfig(data=DataConfig(view_dropout=vd), loss=LossConfig(reprojection=True))
+    module = HandMvNetModule(resolve_model_config("cpu_tiny", {}), train_cfg)
+    module.eval()  # BatchNorm on running statistics: in training mode its batch statistics join the views
+    cfg = DataConfig(root=synth, augment=False, view_dropout=vd)
+    split = SeededSplit(build_split(cfg, "train"), build_transform(cfg, True, module.model.input_spec), 1)
+    batch = collate_multiview([split[(i, 0)] for i in range(4)])
+    batch["images"].requires_grad_(True)
+    fusion = module._fusion_mask(batch, "train")
+    assert fusion is not None and torch.equal(fusion, batch["fusion_mask"]) and not bool(fusion.all())
+    assert module._fusion_mask(batch, "val") is None  # validation sees every view
+    out = module(batch, fusion)
+    compute_losses(out, batch, module.loss_cfg)["loss"].backward()
+    grad = batch["images"].grad.abs().flatten(2).sum(-1)  # (B, V)
+    # the fusion saw only the kept views: the 3D equals the network's on those views alone
+    with torch.no_grad():
+        for b in range(4):
+            keep = torch.nonzero(fusion[b])[:, 0].tolist()
+            plain = {k: (v.detach() if torch.is_tensor(v) else v) for k, v in batch.items()}
+            sub = module(_one(plain, b, keep))
+            torch.testing.assert_close(out.joints[b:b + 1].detach(), sub.joints, rtol=0, atol=1e-5)
+    return fusion, grad
+
+
+def test_a_dropped_view_is_hidden_from_the_fusion_but_supervised(synth):
+    fusion, grad = _dropped_image_grad(synth, supervise=True)
+    assert bool((grad[~fusion] > 0).all())  # its 2D losses train the backbone
+    assert bool((grad[fusion] > 0).all())
+    fusion, grad = _dropped_image_grad(synth, supervise=False)
+    assert float(grad[~fusion].max()) == 0.0  # off: a dropped view takes no part at all
+    assert bool((grad[fusion] > 0).all())
+
+
+class _TickAndRecordMasks(pl.Callback):
+    """One mocked second per training batch; records the view mask each training forward gets."""
+
+    def __init__(self):
+        self.now, self.masks, self.label_masks = 0.0, [], []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def on_fit_start(self, trainer, pl_module):
+        def hook(model, args, kwargs):
+            if model.training:
+                self.masks.append(kwargs["view_mask"].clone())
+        pl_module.model.register_forward_pre_hook(hook, with_kwargs=True)
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self.now += 1.0
+        self.label_masks.append(batch["view_mask"].clone())
+
+
+def test_view_dropout_stops_at_until_frac_of_a_mocked_clock(synth, tmp_path):
+    from _synthfix import TINY
+    from handmvnet.training.run import fit, prepare_run
+
+    config = Path(__file__).resolve().parents[2] / "src" / "handmvnet" / "configs" / "test_tiny.yaml"
+    over = [*TINY, f"data.root={synth}", "data.limit_train_samples=4", "trainer.max_epochs=1000",
+            "trainer.max_time=00:00:00:20", "schedule.milestones_frac=[0.75]", "data.val_split=null",
+            "data.batch_size=2", "data.view_dropout.enabled=true", "data.view_dropout.prob=1.0",
+            "data.view_dropout.until_frac=0.5"]
+    spec = prepare_run(config, over, out=tmp_path)
+    spec.run_dir = tmp_path / "run"
+    rec = _TickAndRecordMasks()
+    fit(spec, extra_callbacks=[rec], clock=rec)
+    assert len(rec.masks) == 20
+    for n, mask in enumerate(rec.masks, 1):  # training step n runs at n mocked seconds of 20
+        assert bool(mask.all()) == (n / 20 >= 0.5), (n, mask)
+    assert all(bool(m.all()) for m in rec.label_masks)  # the losses saw every view throughout
+    log = (spec.run_dir / "train.log").read_text()
+    assert "view dropout: off from step 9 (50% of the budget spent)" in log
+
+
+@pytest.mark.parametrize("over, words", [
+    (["data.view_dropout.min_views=1"], "'data.view_dropout.min_views' must be at least 2"),
+    (["data.view_dropout.prob=1.5"], "'data.view_dropout.prob' must be in [0, 1]"),
+    (["data.view_dropout.until_frac=0"], "'data.view_dropout.until_frac' must be in (0, 1]"),
+    (["data.view_dropout.until_frac=0.5", "trainer.max_time=null"], "set 'trainer.max_time' or"),
+])  # fmt: skip
+def test_bad_view_dropout_settings_are_refused(synth, over, words):
+    from handmvnet.errors import ConfigError
+    from handmvnet.training.config import load_train_config
+
+    config = Path(__file__).resolve().parents[2] / "src" / "handmvnet" / "configs" / "test_tiny.yaml"
+    with pytest.raises(ConfigError) as e:
+        load_train_config(config, [f"data.root={synth}", "data.view_dropout.enabled=true", *over])
+    assert words in str(e.value) and "\n" not in str(e.value)

@@ -21,7 +21,9 @@ val_batch_size: 128
 num_workers: 1
 threads: 1
 optim: {lr: 2.0e-3, weight_decay: 0.01}
-schedule: {milestones: [1400, 2000], gamma: 0.3, interval: step}   # 2500-3700 steps in 15 min on the shared 2-core CPU (measured)
+# stages at 40 % and 60 % of trainer.max_time whatever the machine's speed (the measured runs
+# of docs/keypoint_fusion.md had step milestones 1400 / 2000: 35-38 % and 50-55 % of their 3666-3988 steps)
+schedule: {milestones_frac: [0.4, 0.6], gamma: 0.3}
 trainer:
   accelerator: cpu
   devices: 1

@@ -42,7 +42,10 @@ data:
   # measured (15 min, 2 quiet cores, 5,825 steps; 300 test samples, MPJPE_rel / PA mm, DLT of its 2D):
   #   4 views 37.1 / 28.8 (DLT 39.5 / 32.4), 3 views 39.5 / 28.8 (41.3 / 32.5), 2 views 44.2 / 29.2 (45.5 / 32.9)
   #   prob 0.35: 4 views 36.8 / 29.0, 2 views 44.8 / 29.3 (DLT 45.1 / 32.6)
-  view_dropout: {enabled: true, min_views: 2, prob: 0.5}
+  # dropped views are hidden from the fusion only (their 2D labels still train the backbone and the 2D
+  # head: `supervise_dropped`, the default), and the last learning-rate stage (from 89 % of the budget)
+  # trains on the full rig
+  view_dropout: {enabled: true, min_views: 2, prob: 0.5, supervise_dropped: true, until_frac: 0.89}
 # the paper's weights (10 heatmap, 1 3D in mm, 1 G2D, 0.5 P2D) but 5 on the 2D L1: from random weights
 # the 3D losses otherwise outweigh the 2D head (at step 1800: val 2D L1 5.42 px vs 5.95, MPJPE 42.0 mm vs
 # 44.5), and better 2D joints make better triangulation and box tracking. 3D compared after subtracting

@@ -46,7 +46,8 @@ Transformed sample (``MultiViewTransform`` output; torch tensors; what the train
 ``root_ref``       (3,) float32             the wrist, view-0 frame
 ``view_mask``      (V,) bool                False for padding views (fixed V for batching)
 ``key``            str
-optional: ``vertices_ref`` (N, 3), ``mano_pose`` (48,), ``mano_betas`` (10,)
+optional: ``vertices_ref`` (N, 3), ``mano_pose`` (48,), ``mano_betas`` (10,); in training with view
+dropout ``fusion_mask`` (V,) bool, the views the fusion sees (:mod:`handmvnet.training.views`)
 =================  =======================  ===========================================================
 
 Invariant (tested): ``crop_from_img(project(K, dist, cam_from_ref @ joints_ref), boxes) ==

@@ -287,6 +287,8 @@ def pad_views(sample: dict[str, Any], num: int) -> dict[str, Any]:
     cat("joints_vis", torch.zeros(1, *sample["joints_vis"].shape[1:]))
     cat("heatmaps", torch.zeros(1, *sample["heatmaps"].shape[1:]))
     cat("view_mask", torch.zeros(1, dtype=torch.bool))
+    if "fusion_mask" in sample:
+        cat("fusion_mask", torch.zeros(1, dtype=torch.bool))
     return out
 
 

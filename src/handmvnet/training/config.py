@@ -54,12 +54,21 @@ class ViewDropout:
     reordered with it first and its 3D labels re-based onto its camera (see
     :func:`handmvnet.training.views.draw_views`). The draws come from ``(trainer.seed, epoch, index)``
     like the augmentation, so resumed runs stay exact.
+
+    ``supervise_dropped`` (default on): a dropped view is hidden from the *fusion* only. Its crop goes
+    through the backbone in any case, and its 2D labels exist, so its heatmap and 2D losses (and the
+    reprojection of the fused 3D into it) still train the network; off, a dropped view takes no part in
+    any loss either, as a view that is really missing. ``until_frac``: view dropout stops once this
+    fraction of the run's budget is spent (:func:`handmvnet.training.schedule.budget_fraction`), so the
+    last learning-rate stage fine-tunes on the full rig; None keeps it to the end.
     """
 
     enabled: bool = False
     min_views: int = 2
     prob: float = 0.5
     random_reference: bool = False
+    supervise_dropped: bool = True
+    until_frac: float | None = None
 
 
 @dataclass
@@ -232,8 +241,8 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
         raise ConfigError(f"'data.format' must be one of {', '.join(FORMATS)}, got {cfg.data.format!r}",
                           source)
     adapter_options(cfg.data.format, cfg.data.options, source)  # an option this format does not take
-    _check_view_dropout(cfg.data.view_dropout, source)
-    _check_schedule(cfg.schedule, cfg.trainer, source)
+    _check_view_dropout(cfg.data.view_dropout, cfg.trainer, source)
+    check_schedule(cfg.schedule, cfg.trainer, source)
     if check_paths:
         if cfg.data.root is None:
             raise ConfigError("missing key 'data.root' (the dataset folder)", source)
@@ -242,12 +251,19 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
     return cfg
 
 
-def _check_view_dropout(vd: ViewDropout, source: str | Path | None) -> None:
+def _check_view_dropout(vd: ViewDropout, t: TrainerConfig, source: str | Path | None) -> None:
     if vd.min_views < 2:
         raise ConfigError(f"'data.view_dropout.min_views' must be at least 2 (the network fuses 2 or more "
                           f"views), got {vd.min_views}", source)
     if not 0.0 <= vd.prob <= 1.0:
         raise ConfigError(f"'data.view_dropout.prob' must be in [0, 1], got {vd.prob}", source)
+    if vd.until_frac is not None and not 0.0 < vd.until_frac <= 1.0:
+        raise ConfigError(f"'data.view_dropout.until_frac' must be in (0, 1] or null, got {vd.until_frac}",
+                          source)
+    has_budget = bool(budget_seconds(t.max_time, source)) or t.max_steps > 0
+    if vd.enabled and vd.until_frac is not None and not has_budget:
+        raise ConfigError("'data.view_dropout.until_frac' is a fraction of the run's budget: set "
+                          "'trainer.max_time' or 'trainer.max_steps'", source)
 
 
 def budget_seconds(max_time: str | None, source: str | Path | None = None) -> float | None:
@@ -261,7 +277,7 @@ def budget_seconds(max_time: str | None, source: str | Path | None = None) -> fl
     return float(((d * 24 + h) * 60 + mi) * 60 + s)
 
 
-def _check_schedule(s: ScheduleConfig, t: TrainerConfig, source: str | Path | None) -> None:
+def check_schedule(s: ScheduleConfig, t: TrainerConfig, source: str | Path | None) -> None:
     budget = budget_seconds(t.max_time, source)
     if not s.by_fraction:
         return

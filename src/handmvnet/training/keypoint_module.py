@@ -16,7 +16,7 @@ millimetres (``loss.joints_3d``), the paper's 3D term; ``val/mpjpe`` (mm) picks 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,7 +29,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset
 from ..config import from_dict, merge, to_dict
 from ..errors import ConfigError, InputError
 from ..keypoints.generator import GeneratorConfig, KeypointBatchGenerator
-from .config import LoggingConfig, OptimConfig, ScheduleConfig, TrainerConfig
+from .config import LoggingConfig, OptimConfig, ScheduleConfig, TrainerConfig, check_schedule
 
 TASK = "keypoint_fusion"
 
@@ -249,14 +249,14 @@ class KeypointFusionModule(pl.LightningModule):
         self._step(batch, "val")
 
     def configure_optimizers(self):
-        from .module import MultiStepSchedule
+        from .schedule import optimizer_and_schedule
 
-        o, s = self.cfg.optim, self.cfg.schedule
-        optimizer = torch.optim.AdamW(
-            self.parameters(), lr=o.lr, weight_decay=o.weight_decay, betas=tuple(o.betas)
-        )
-        scheduler = MultiStepSchedule(optimizer, milestones=list(s.milestones), gamma=s.gamma)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": s.interval}}
+        return optimizer_and_schedule(self, self.cfg.optim, self.cfg.schedule)
+
+    def on_train_start(self) -> None:
+        from .schedule import log_initial_stage
+
+        log_initial_stage(self)
 
 
 class KeypointDataModule(pl.LightningDataModule):
@@ -321,6 +321,7 @@ def prepare_keypoint_run(
         data = load_yaml(source)
         run_dir = new_run_dir(Path(out) if out is not None else Path("runs"), str(data.get("name", TASK)))
     cfg = from_dict(KeypointTrainConfig, apply_overrides(data, overrides), source=source)
+    check_schedule(cfg.schedule, cfg.trainer, source)
     try:
         model_config = model_config_of(cfg)
     except InputError as e:
@@ -337,11 +338,13 @@ def prepare_keypoint_run(
     return KeypointRunSpec(cfg, model_config, run_dir, ckpt)
 
 
-def fit_keypoint(spec: KeypointRunSpec, extra_callbacks: Sequence[Any] = ()):
-    """Train (or resume) a keypoint-fusion run; returns the finished Trainer."""
+def fit_keypoint(spec: KeypointRunSpec, extra_callbacks: Sequence[Any] = (), quiet: bool = False,
+                 clock: Callable[[], float] | None = None):
+    """Train (or resume) a keypoint-fusion run; returns the finished Trainer. ``quiet`` and ``clock`` as
+    for :func:`handmvnet.training.run.fit` (the run's ``train.log`` gets every line either way)."""
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
-    from .trainer import build_trainer, save_final
+    from .trainer import build_trainer, console_and_log, is_child_rank, save_final
 
     cfg = spec.cfg
     torch.set_num_threads(cfg.threads)
@@ -353,14 +356,17 @@ def fit_keypoint(spec: KeypointRunSpec, extra_callbacks: Sequence[Any] = ()):
         start = int(state.get("global_step", 0))
     dm = KeypointDataModule(cfg, spec.model_config, start)
     cfg.trainer.limit_train_batches = cfg.steps_per_epoch
-    try:
-        trainer = build_trainer(spec, has_val=cfg.val_batches > 0, extra_callbacks=extra_callbacks)
-    except (MisconfigurationException, ValueError, ModuleNotFoundError) as e:
-        raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
-    try:
-        trainer.fit(module, datamodule=dm, ckpt_path=str(spec.resume_from) if spec.resume_from else None)
-    except MisconfigurationException as e:
-        raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
-    if trainer.global_step > 0 and not trainer.interrupted:
-        save_final(trainer, spec.run_dir / "checkpoints" / "last.ckpt")
+    log_path = None if is_child_rank() else spec.run_dir / "train.log"
+    with console_and_log(log_path, quiet, resumed=spec.resume_from):
+        try:
+            trainer = build_trainer(spec, has_val=cfg.val_batches > 0, extra_callbacks=extra_callbacks,
+                                    quiet=quiet, clock=clock)
+        except (MisconfigurationException, ValueError, ModuleNotFoundError) as e:
+            raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
+        try:
+            trainer.fit(module, datamodule=dm, ckpt_path=str(spec.resume_from) if spec.resume_from else None)
+        except MisconfigurationException as e:
+            raise ConfigError(f"trainer: {str(e).splitlines()[0]}") from None
+        if trainer.global_step > 0 and not trainer.interrupted:
+            save_final(trainer, spec.run_dir / "checkpoints" / "last.ckpt")
     return trainer

@@ -12,7 +12,6 @@ loads with ``torch.load(weights_only=True)``.
 from __future__ import annotations
 
 import random
-from collections import Counter
 from typing import Any
 
 import lightning.pytorch as pl
@@ -23,24 +22,7 @@ from torch import Tensor
 
 from .config import TrainConfig, config_to_dict, resolve_loss
 from .losses import compute_losses, mpjpe_mm
-from .schedule import BudgetTimer, FractionSchedule, budget_fraction
-
-
-class MultiStepSchedule(torch.optim.lr_scheduler.MultiStepLR):
-    """``MultiStepLR`` whose state is plain data (its ``milestones`` Counter is stored as a dict).
-
-    A ``collections.Counter`` would make the checkpoint unloadable with ``torch.load(weights_only=True)``.
-    """
-
-    def state_dict(self) -> dict[str, Any]:
-        state = super().state_dict()
-        state["milestones"] = {int(k): int(v) for k, v in state["milestones"].items()}
-        return state
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        state = dict(state_dict)
-        state["milestones"] = Counter(state["milestones"])
-        super().load_state_dict(state)
+from .schedule import budget_fraction, log_initial_stage, optimizer_and_schedule
 
 
 def _rng_state() -> dict[str, Any]:
@@ -79,6 +61,8 @@ class HandMvNetModule(pl.LightningModule):
         self.uses_camera = bool(model_config.get("use_camera", True))
         self.loss_cfg = resolve_loss(cfg.loss, self.uses_camera)
         self.optim_cfg, self.schedule_cfg = cfg.optim, cfg.schedule
+        self.view_dropout_cfg = cfg.data.view_dropout
+        self._full_rig_logged = False
         self.save_hyperparameters({"model_config": model_config, "train_config": config_to_dict(cfg)})
         self.model = build_model(model_config)
         #: the latest (batch, output) of sample 0, detached on the CPU, for the picture callback
@@ -87,20 +71,36 @@ class HandMvNetModule(pl.LightningModule):
         self._running_n = 0
 
     # -- forward ------------------------------------------------------------------------------------------
-    def forward(self, batch: dict[str, Tensor]):
+    def forward(self, batch: dict[str, Tensor], view_mask: Tensor | None = None):
         """Run the network on a collated batch (images (B, V, 3, S, S), boxes (B, V, 4), intrinsics).
 
-        No extrinsics are passed: the absolute root is not trained, and the losses project with the
-        batch's own ``cam_from_ref``.
+        ``view_mask``: the views the fusion sees (default the batch's ``view_mask``). No extrinsics are
+        passed: the absolute root is not trained, and the losses project with the batch's own
+        ``cam_from_ref``.
         """
         return self.model(
             batch["images"], batch["boxes"],
             intrinsics=batch["intrinsics"] if self.uses_camera else None,
-            view_mask=batch.get("view_mask"),
+            view_mask=batch.get("view_mask") if view_mask is None else view_mask,
         )
 
+    def _fusion_mask(self, batch: dict[str, Tensor], stage: str) -> Tensor | None:
+        """The view dropout's ``fusion_mask`` of a training batch while dropout is on (before
+        ``view_dropout.until_frac`` of the budget), else None (the batch's ``view_mask``)."""
+        if stage != "train" or "fusion_mask" not in batch:
+            return None
+        until = self.view_dropout_cfg.until_frac
+        if until is not None and budget_fraction(self._trainer) >= until:
+            if not self._full_rig_logged:
+                self._full_rig_logged = True
+                step = self._trainer.global_step if self._trainer is not None else 0
+                rank_zero_info(f"view dropout: off from step {step} ({100 * until:.0f}% of the budget "
+                               "spent), the full rig to the end")
+            return None
+        return batch["fusion_mask"]
+
     def _step(self, batch: dict[str, Tensor], stage: str) -> dict[str, Tensor]:
-        out = self(batch)
+        out = self(batch, self._fusion_mask(batch, stage))
         terms = compute_losses(out, batch, self.loss_cfg)
         terms["mpjpe"] = mpjpe_mm(out.joints.detach(), batch["joints_rel"])
         bs = int(batch["images"].shape[0])
@@ -142,30 +142,10 @@ class HandMvNetModule(pl.LightningModule):
 
     # -- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):
-        o, s = self.optim_cfg, self.schedule_cfg
-        optimizer = torch.optim.AdamW(self.parameters(), lr=o.lr, weight_decay=o.weight_decay,
-                                      betas=tuple(o.betas))
-        if s.by_fraction:  # on the fraction of the budget spent, stepped after every optimiser step
-            scheduler = FractionSchedule(optimizer, s, lambda: budget_fraction(self._trainer),
-                                         self._log_stage)
-            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
-        scheduler = MultiStepSchedule(optimizer, milestones=list(s.milestones), gamma=s.gamma)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": s.interval}}
-
-    def _log_stage(self, stage: str, fraction: float, lrs: list[float]) -> None:
-        """One line in the console and ``train.log`` at each stage change of a :class:`FractionSchedule`."""
-        trainer = self._trainer
-        if trainer is None or not trainer.is_global_zero:
-            return
-        timer = next((c for c in trainer.callbacks if isinstance(c, BudgetTimer)), None)
-        clock = f", {timer.time_elapsed():.1f} s of {timer.duration_s:.0f} s" if timer is not None else ""
-        rank_zero_info(f"lr schedule: {stage} at step {trainer.global_step}{clock} "
-                       f"({100 * fraction:.1f}% of the budget): lr {lrs[0]:.4g}")
+        return optimizer_and_schedule(self, self.optim_cfg, self.schedule_cfg)
 
     def on_train_start(self) -> None:
-        sched = self.lr_schedulers()
-        if isinstance(sched, FractionSchedule):  # the stage the run starts (or resumes) in
-            self._log_stage(str(sched.stage), budget_fraction(self._trainer), sched.get_last_lr())
+        log_initial_stage(self)
 
     # -- exact resume -------------------------------------------------------------------------------------
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:

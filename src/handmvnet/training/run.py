@@ -124,7 +124,7 @@ def fit(spec: RunSpec, extra_callbacks: Sequence[Any] = (), datasets: dict[str, 
     if getattr(spec, "kind", None) == "keypoint_fusion":  # training/keypoint_module.py
         from .keypoint_module import fit_keypoint
 
-        return fit_keypoint(spec, extra_callbacks)  # type: ignore[arg-type]
+        return fit_keypoint(spec, extra_callbacks, quiet=quiet, clock=clock)  # type: ignore[arg-type]
 
     from .datamodule import HandDataModule
     from .module import HandMvNetModule

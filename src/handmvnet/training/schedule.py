@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from datetime import timedelta
 from typing import Any
@@ -31,8 +32,9 @@ from typing import Any
 import torch
 from lightning.pytorch.callbacks import Timer
 from lightning.pytorch.trainer.states import RunningStage
+from lightning.pytorch.utilities.rank_zero import rank_zero_info
 
-from .config import ScheduleConfig
+from .config import OptimConfig, ScheduleConfig
 
 #: the warm-up starts at this fraction of the learning rate
 WARMUP_START = 0.01
@@ -161,3 +163,51 @@ def budget_fraction(trainer: Any) -> float:
     if trainer.world_size > 1:  # one stage change for all ranks: their clocks differ by milliseconds
         f = float(trainer.strategy.broadcast(f, src=0))
     return f
+
+
+class MultiStepSchedule(torch.optim.lr_scheduler.MultiStepLR):
+    """``MultiStepLR`` whose state is plain data (its ``milestones`` Counter is stored as a dict).
+
+    A ``collections.Counter`` would make the checkpoint unloadable with ``torch.load(weights_only=True)``.
+    """
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["milestones"] = {int(k): int(v) for k, v in state["milestones"].items()}
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        state = dict(state_dict)
+        state["milestones"] = Counter(state["milestones"])
+        super().load_state_dict(state)
+
+
+def optimizer_and_schedule(module: Any, optim: OptimConfig, schedule: ScheduleConfig) -> dict[str, Any]:
+    """``configure_optimizers``'s answer for a LightningModule: AdamW on its parameters and the schedule
+    (a :class:`FractionSchedule` stepped after every optimiser step when ``schedule.by_fraction``, with a
+    ``lr schedule:`` line at each stage change; else :class:`MultiStepSchedule` on steps or epochs)."""
+    optimizer = torch.optim.AdamW(module.parameters(), lr=optim.lr, weight_decay=optim.weight_decay,
+                                  betas=tuple(optim.betas))
+    if schedule.by_fraction:
+        scheduler = FractionSchedule(optimizer, schedule, lambda: budget_fraction(module._trainer),
+                                     lambda stage, f, lrs: log_stage(module._trainer, stage, f, lrs))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+    scheduler = MultiStepSchedule(optimizer, milestones=list(schedule.milestones), gamma=schedule.gamma)
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": schedule.interval}}
+
+
+def log_stage(trainer: Any, stage: str, fraction: float, lrs: list[float]) -> None:
+    """One line in the console and ``train.log`` at each stage change of a :class:`FractionSchedule`."""
+    if trainer is None or not trainer.is_global_zero:
+        return
+    timer = next((c for c in trainer.callbacks if isinstance(c, BudgetTimer)), None)
+    clock = f", {timer.time_elapsed():.1f} s of {timer.duration_s:.0f} s" if timer is not None else ""
+    rank_zero_info(f"lr schedule: {stage} at step {trainer.global_step}{clock} "
+                   f"({100 * fraction:.1f}% of the budget): lr {lrs[0]:.4g}")
+
+
+def log_initial_stage(module: Any) -> None:
+    """``on_train_start``: the stage a run starts (or resumes) in, for a :class:`FractionSchedule`."""
+    sched = module.lr_schedulers()
+    if isinstance(sched, FractionSchedule):
+        log_stage(module._trainer, str(sched.stage), budget_fraction(module._trainer), sched.get_last_lr())

@@ -1,7 +1,11 @@
 """View dropout: random view subsets of the training samples (:class:`~.config.ViewDropout`).
 
 Dropped views are **masked**, not removed: the transformed sample keeps all V views, and
-``view_mask[v]`` is False for the dropped ones. Why masking rather than dropping:
+``fusion_mask[v]`` is False for the dropped ones (the training step passes it to the network as its
+``view_mask``). Their 2D labels stay valid, so by default (``supervise_dropped``) ``view_mask``, which
+weights the losses, keeps them: a dropped view still trains the backbone and the 2D head and receives
+the reprojection of the fused 3D, which costs nothing since its crop goes through the backbone anyway
+(measured on the quick start: see ``configs/quickstart_synth.yaml``). Why masking rather than dropping:
 
 * indices never move, so a view's image, box, camera, 2D labels and heatmaps cannot come apart;
 * the network already treats a masked view as absent (no token of it is ever a key of the fusion or of
@@ -50,9 +54,10 @@ def draw_views(v: int, cfg: ViewDropout, rng: np.random.Generator) -> tuple[list
 
 
 class ViewDropoutTransform:
-    """``transform`` of a raw sample with :func:`draw_views` applied: reordered (random reference) and
-    with ``view_mask`` False on the dropped views. Called as ``(sample, rng=...)`` by
-    :class:`~handmvnet.training.datamodule.SeededSplit`."""
+    """``transform`` of a raw sample with :func:`draw_views` applied: reordered (random reference), with
+    ``fusion_mask`` False on the dropped views (the views the fusion may see) and, unless
+    ``cfg.supervise_dropped``, ``view_mask`` too (the views the losses use). Called as
+    ``(sample, rng=...)`` by :class:`~handmvnet.training.datamodule.SeededSplit`."""
 
     def __init__(self, transform: Any, cfg: ViewDropout):
         self.transform, self.cfg = transform, cfg
@@ -68,5 +73,7 @@ class ViewDropoutTransform:
         out = self.transform(sample, rng=rng)
         mask = out["view_mask"].clone()
         mask[: len(keep)] &= torch.tensor(keep)  # views padded after them stay False
-        out["view_mask"] = mask
+        out["fusion_mask"] = mask
+        if not self.cfg.supervise_dropped:
+            out["view_mask"] = mask.clone()
         return out
