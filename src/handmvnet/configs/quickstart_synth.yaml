@@ -30,7 +30,12 @@ data:
   root: data/synth_quickstart
   batch_size: 8
   val_batch_size: 16
-  num_workers: 1
+  # the samples in memory after the first epoch (no augmentation: a sample's crops are the same in every
+  # epoch; about 0.7 GB for the 2,400 training samples), loaded in the training process: measured on a
+  # 2-core AMD EPYC, 139 ms a step against 190 ms with one loader worker and no cache (which competes
+  # with the 2 compute threads for the 2 cores), 162 ms with neither
+  cache: true
+  num_workers: 0
   # no photometric augmentation: the renderer already randomises exposure, white balance, blur, noise
   # and JPEG quality, and the default augmentation (made for 256 px crops) slows learning at 64 px:
   # measured at step 1800, val MPJPE 46.0 mm / 2D L1 6.66 px with it, 44.5 / 5.95 without

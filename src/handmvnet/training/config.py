@@ -82,7 +82,11 @@ class DataConfig:
     take is an error), ``transform`` to ``MultiViewTransform``, ``augmentation`` is the training
     augmentation when ``augment`` is on (keys given override ``Augmentation.default_train()``,
     photometric, as the reference code); ``view_dropout`` draws random view subsets of the training
-    samples (:class:`ViewDropout`).
+    samples (:class:`ViewDropout`). ``cache`` keeps the transformed training samples in memory after
+    their first epoch (about 0.3 MB per 4-view sample of 64 px crops; held by each loader worker):
+    without augmentation a sample's crops and heatmaps are the same in every epoch, so later epochs
+    skip decoding and cropping; needs ``augment: false`` and no ``view_dropout.random_reference``
+    (view dropout's masks are still drawn for every epoch).
     """
 
     format: str = "native"
@@ -100,6 +104,7 @@ class DataConfig:
     transform: TransformConfig = field(default_factory=TransformConfig)
     augmentation: Augmentation = field(default_factory=Augmentation.default_train)
     view_dropout: ViewDropout = field(default_factory=ViewDropout)
+    cache: bool = False
 
 
 @dataclass
@@ -242,6 +247,11 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
                           source)
     adapter_options(cfg.data.format, cfg.data.options, source)  # an option this format does not take
     _check_view_dropout(cfg.data.view_dropout, cfg.trainer, source)
+    vd = cfg.data.view_dropout
+    if cfg.data.cache and (cfg.data.augment or vd.enabled and vd.random_reference):
+        raise ConfigError("'data.cache' keeps each transformed training sample for every epoch, so the "
+                          "transform must draw nothing: set 'data.augment: false' and no "
+                          "'data.view_dropout.random_reference'", source)
     check_schedule(cfg.schedule, cfg.trainer, source)
     if check_paths:
         if cfg.data.root is None:

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 
 from ..codec import InputSpec
 from ..data.registry import adapter_options, build_dataset
+from ..data.schema import num_views
 from ..data.transforms import MultiViewTransform, collate_multiview
 from .config import DataConfig
 from .views import ViewDropoutTransform
@@ -104,20 +105,53 @@ class ResumableDataLoader(DataLoader):
 class SeededSplit(Dataset):
     """A split whose sample ``index`` of epoch ``epoch`` is ``transform(raw, rng)`` with
     ``rng = default_rng([seed, epoch, index])``; indexed by the ``(index, epoch)`` pairs of
-    :class:`ResumableSampler` (a plain int means epoch 0). ``transform`` None returns ``dataset[index]``."""
+    :class:`ResumableSampler` (a plain int means epoch 0). ``transform`` None returns ``dataset[index]``.
 
-    def __init__(self, dataset: Dataset, transform: Any = None, seed: int = 0):
+    ``cache``: keep each transformed sample in memory from its first use on (in the loader worker that
+    made it), for a transform that draws nothing (no augmentation; see ``DataConfig.cache``). A
+    :class:`ViewDropoutTransform`'s masks are then drawn anew for every epoch on the cached sample, with
+    the same draws as without the cache.
+    """
+
+    def __init__(self, dataset: Dataset, transform: Any = None, seed: int = 0, cache: bool = False):
         self.dataset, self.transform, self.seed = dataset, transform, int(seed)
+        self._cache: dict[int, tuple[int, Any]] | None = {} if cache and transform is not None else None
+        base = transform.transform if isinstance(transform, ViewDropoutTransform) else transform
+        if self._cache is not None and (getattr(base, "augment", None) is not None
+                                        or getattr(transform, "cfg", None) is not None
+                                        and transform.cfg.random_reference):
+            raise ValueError("a cached split needs a transform that draws nothing: no augmentation and "
+                             "no random reference view")
 
     def __len__(self) -> int:
         return len(self.dataset)  # type: ignore[arg-type]
 
     def __getitem__(self, key: int | tuple[int, int]) -> Any:
         index, epoch = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (int(key), 0)
+        rng = np.random.default_rng([self.seed, epoch, index])
+        if self._cache is not None:
+            return self._cached(index, rng)
         sample = self.dataset[index]
         if self.transform is None:
             return sample
-        return self.transform(sample, rng=np.random.default_rng([self.seed, epoch, index]))
+        return self.transform(sample, rng=rng)
+
+    def _cached(self, index: int, rng: np.random.Generator) -> Any:
+        dropout = self.transform if isinstance(self.transform, ViewDropoutTransform) else None
+        hit = self._cache.get(index)
+        if hit is None:
+            sample = self.dataset[index]
+            base = dropout.transform if dropout is not None else self.transform
+            hit = self._cache[index] = (num_views(sample), base(sample, rng=np.random.default_rng(0)))
+        v, kept = hit
+        out = {k: _copy(x) for k, x in kept.items()}  # what a user does to its sample stays out of the cache
+        return dropout.mask_transformed(out, v, rng) if dropout is not None else out
+
+
+def _copy(x: Any) -> Any:
+    if torch.is_tensor(x):
+        return x.clone()
+    return x.copy() if isinstance(x, np.ndarray) else x
 
 
 def _limit(ds: Dataset, n: int | None) -> Dataset:
@@ -158,7 +192,7 @@ class HandDataModule(pl.LightningDataModule):
         if "train" not in self.datasets:
             raw = _limit(build_split(self.cfg, self.cfg.train_split), self.cfg.limit_train_samples)
             transform = build_transform(self.cfg, True, self.spec)
-            self.datasets["train"] = SeededSplit(raw, transform, self.seed)
+            self.datasets["train"] = SeededSplit(raw, transform, self.seed, cache=self.cfg.cache)
         elif not isinstance(self.datasets["train"], SeededSplit):
             self.datasets["train"] = SeededSplit(self.datasets["train"])
         if "val" not in self.datasets and self.cfg.val_split:

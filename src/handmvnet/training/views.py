@@ -70,7 +70,19 @@ class ViewDropoutTransform:
         order, keep = draw_views(num_views(sample), self.cfg, rng.spawn(1)[0])
         if order != sorted(order):
             sample = select_views(sample, order)
-        out = self.transform(sample, rng=rng)
+        return self._mask(self.transform(sample, rng=rng), keep)
+
+    def mask_transformed(self, out: dict[str, Any], v: int, rng: np.random.Generator) -> dict[str, Any]:
+        """The masks of ``__call__`` applied to an already transformed sample of ``v`` raw views (a
+        cached one), with the same draws from the same ``rng``: only without ``random_reference``, whose
+        reordering re-bases the raw sample's labels before the transform."""
+        if self.cfg.random_reference:
+            raise ValueError("a random reference view reorders the raw sample: it cannot be applied to a "
+                             "transformed one")
+        _, keep = draw_views(v, self.cfg, rng.spawn(1)[0])
+        return self._mask(dict(out), keep)
+
+    def _mask(self, out: dict[str, Any], keep: list[bool]) -> dict[str, Any]:
         mask = out["view_mask"].clone()
         mask[: len(keep)] &= torch.tensor(keep)  # views padded after them stay False
         out["fusion_mask"] = mask
