@@ -31,9 +31,10 @@ data:
   batch_size: 8
   val_batch_size: 16
   # the samples in memory after the first epoch (no augmentation: a sample's crops are the same in every
-  # epoch; about 0.7 GB for the 2,400 training samples), loaded in the training process: measured on a
-  # 2-core AMD EPYC, 139 ms a step against 190 ms with one loader worker and no cache (which competes
-  # with the 2 compute threads for the 2 cores), 162 ms with neither
+  # epoch; about 0.7 GB for the 2,400 training samples), loaded in the training process: measured back
+  # to back on a 2-core AMD EPYC, 139 ms a step against 190 ms with one loader worker and no cache (the
+  # worker competes with the 2 compute threads for the 2 cores), 162 ms with neither (that machine's
+  # speed drifted by up to 50 % within the hour: compare step counts of runs made side by side)
   cache: true
   num_workers: 0
   # no photometric augmentation: the renderer already randomises exposure, white balance, blur, noise
@@ -41,15 +42,21 @@ data:
   # measured at step 1800, val MPJPE 46.0 mm / 2D L1 6.66 px with it, 44.5 / 5.95 without
   augment: false
   limit_val_samples: 96   # keeps each validation to a few seconds
-  # one model for every subset of the rig: half the training samples keep 2 or 3 of their 4 views
-  # (masked; the reference view 0 always stays). Without it the 4-view model evaluated on 2 views gave
-  # 68.1 mm MPJPE_rel against 44.3 mm for the DLT of its own 2D joints
-  # measured (15 min, 2 quiet cores, 5,825 steps; 300 test samples, MPJPE_rel / PA mm, DLT of its 2D):
-  #   4 views 37.1 / 28.8 (DLT 39.5 / 32.4), 3 views 39.5 / 28.8 (41.3 / 32.5), 2 views 44.2 / 29.2 (45.5 / 32.9)
-  #   prob 0.35: 4 views 36.8 / 29.0, 2 views 44.8 / 29.3 (DLT 45.1 / 32.6)
-  # dropped views are hidden from the fusion only (their 2D labels still train the backbone and the 2D
-  # head: `supervise_dropped`, the default), and the last learning-rate stage (from 89 % of the budget)
-  # trains on the full rig
+  # one model for every subset of the rig: half the training samples show the fusion only 2 or 3 of their
+  # 4 views (masked; the reference view 0 always stays). Without it the 4-view model evaluated on 2 views
+  # gave 68.1 mm MPJPE_rel against 44.3 mm for the DLT of its own 2D joints. Dropped views are hidden
+  # from the fusion only (their 2D labels still train the backbone and the 2D head:
+  # `supervise_dropped`), and the last learning-rate stage (from 89 % of the budget) trains on the full
+  # rig. Measured (15 min, 300 test samples, MPJPE_rel / PA mm; HandMvNet, DLT of its 2D; README):
+  #   2-core AMD EPYC, 4,891 steps: 4 views 37.4 / 29.3 (40.1 / 32.7), 3 views 40.5 / 29.2 (42.1 / 32.8),
+  #     2 views 45.5 / 29.5 (47.0 / 33.0); without dropout (and one loader
+  #     worker, no cache) 4,742 steps, 4 views 36.5 / 28.6
+  #   1 core each, side by side: this config 40.0 / 30.5 at 4 views, 50.0 at 2 (DLT 49.9); without
+  #     dropout 39.0 / 30.3; prob 0.25 38.8 / 30.6, 49.9 at 2 (DLT 47.9); prob 0.5 with until_frac 0.74
+  #     39.6 / 30.4, 51.5 at 2 (DLT 50.2); prob 0.25 on 2 cores (4,349 steps): 37.3 / 28.7 at 4 views,
+  #     46.0 at 2 (DLT 45.7)
+  #   also tried (2 cores): every sample fused twice from one backbone pass, all views and a subset,
+  #     both 3D losses: 18 % fewer steps and 38.0 / 29.5 at 4 views, so not kept
   view_dropout: {enabled: true, min_views: 2, prob: 0.5, supervise_dropped: true, until_frac: 0.89}
 # the paper's weights (10 heatmap, 1 3D in mm, 1 G2D, 0.5 P2D) but 5 on the 2D L1: from random weights
 # the 3D losses otherwise outweigh the 2D head (at step 1800: val 2D L1 5.42 px vs 5.95, MPJPE 42.0 mm vs
