@@ -125,8 +125,10 @@ def test_detection_inside_a_box_maps_back_to_the_image(renders):
                     hits.append(np.median(np.linalg.norm(d.joints_2d - s["joints_2d"][v], axis=-1)))
         with pytest.raises(InputError, match="detection box"):
             det.detect(s["images"][0], [10, 10, 5, 20])
-    # full-image pixels again (a crop-pixel result would be off by the box's offset, ~100 px here)
-    assert len(hits) >= 3 and np.median(hits) < 20.0
+    # full-image pixels again (a crop-pixel result would be off by the box's offset, ~100 px here). The
+    # bound leaves room for the detector's own error on renders, which varies with the CPU's kernels
+    # (median of the per-view medians 21.4 px on a 2-core AMD EPYC, under 20 px on the Intel machines)
+    assert len(hits) >= 3 and np.median(hits) < 45.0, hits
 
 
 @needs_real
