@@ -116,10 +116,11 @@ class SeededSplit(Dataset):
     def __init__(self, dataset: Dataset, transform: Any = None, seed: int = 0, cache: bool = False):
         self.dataset, self.transform, self.seed = dataset, transform, int(seed)
         self._cache: dict[int, tuple[int, Any]] | None = {} if cache and transform is not None else None
-        base = transform.transform if isinstance(transform, ViewDropoutTransform) else transform
-        if self._cache is not None and (getattr(base, "augment", None) is not None
-                                        or getattr(transform, "cfg", None) is not None
-                                        and transform.cfg.random_reference):
+        # with a cache: the transform that is cached, and the view dropout drawn on top of it per epoch
+        self._dropout = transform if isinstance(transform, ViewDropoutTransform) else None
+        self._base = self._dropout.transform if self._dropout is not None else transform
+        random_reference = self._dropout is not None and self._dropout.cfg.random_reference
+        if self._cache is not None and (getattr(self._base, "augment", None) is not None or random_reference):
             raise ValueError("a cached split needs a transform that draws nothing: no augmentation and "
                              "no random reference view")
 
@@ -137,15 +138,13 @@ class SeededSplit(Dataset):
         return self.transform(sample, rng=rng)
 
     def _cached(self, index: int, rng: np.random.Generator) -> Any:
-        dropout = self.transform if isinstance(self.transform, ViewDropoutTransform) else None
         hit = self._cache.get(index)
-        if hit is None:
+        if hit is None:  # the base transform draws nothing (checked above): any generator will do
             sample = self.dataset[index]
-            base = dropout.transform if dropout is not None else self.transform
-            hit = self._cache[index] = (num_views(sample), base(sample, rng=np.random.default_rng(0)))
+            hit = self._cache[index] = (num_views(sample), self._base(sample, rng=np.random.default_rng(0)))
         v, kept = hit
         out = {k: _copy(x) for k, x in kept.items()}  # what a user does to its sample stays out of the cache
-        return dropout.mask_transformed(out, v, rng) if dropout is not None else out
+        return self._dropout.mask_transformed(out, v, rng) if self._dropout is not None else out
 
 
 def _copy(x: Any) -> Any:
