@@ -34,7 +34,8 @@ def save_checkpoint(path: str | Path, model: nn.Module, **extra: Any) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    # contiguous: a model trained in channels_last (NHWC) memory writes the same file as one in NCHW
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     data = {
         "format": FORMAT,
         "version": VERSION,

@@ -138,6 +138,10 @@ class OptimConfig:
     lr: float = 1e-4
     weight_decay: float = 0.05
     betas: tuple[float, float] = (0.9, 0.999)
+    #: AdamW's fused kernel (the same update, one pass over all parameters: the quick start's steps ~7 %
+    #: faster on a 2-core CPU, benchmarks/bench_train_step.py); not used with ``16-mixed`` precision,
+    #: whose gradient scaler Lightning unscales itself before clipping
+    fused: bool = True
 
 
 @dataclass
@@ -195,6 +199,9 @@ class TrainerConfig:
     log_every_n_steps: int = 10
     #: also write ``last.ckpt`` every this many optimiser steps (0 = only at validation / epoch end)
     checkpoint_every_n_steps: int = 0
+    #: train the convolutions in channels_last (NHWC) memory: the quick start's steps ~15 % faster on a
+    #: 2-core AVX2 CPU (benchmarks/bench_train_step.py); checkpoints are written in the usual layout either way
+    channels_last: bool = True
 
 
 @dataclass

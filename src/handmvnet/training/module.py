@@ -65,6 +65,8 @@ class HandMvNetModule(pl.LightningModule):
         self._full_rig_logged = False
         self.save_hyperparameters({"model_config": model_config, "train_config": config_to_dict(cfg)})
         self.model = build_model(model_config)
+        if cfg.trainer.channels_last:  # the network feeds its backbone NHWC crops when its weights are
+            self.model.to(memory_format=torch.channels_last)
         #: the latest (batch, output) of sample 0, detached on the CPU, for the picture callback
         self.last_visual: dict[str, dict[str, Tensor]] = {}
         self._running: dict[str, float] = {}
@@ -155,6 +157,8 @@ class HandMvNetModule(pl.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["rng_state"] = _rng_state()
+        # the usual (NCHW) layout whatever memory format the run trains in
+        checkpoint["state_dict"] = {k: v.contiguous() for k, v in checkpoint["state_dict"].items()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if "rng_state" in checkpoint:

@@ -182,12 +182,21 @@ class MultiStepSchedule(torch.optim.lr_scheduler.MultiStepLR):
         super().load_state_dict(state)
 
 
+def _grad_scaler(module: Any) -> bool:
+    """Whether the run scales its gradients (``16-mixed``): Lightning then unscales them itself before
+    clipping, which a fused AdamW (unscaling inside its step) does not allow."""
+    trainer = getattr(module, "_trainer", None)
+    plugin = getattr(trainer, "precision_plugin", None)
+    return getattr(plugin, "scaler", None) is not None
+
+
 def optimizer_and_schedule(module: Any, optim: OptimConfig, schedule: ScheduleConfig) -> dict[str, Any]:
-    """``configure_optimizers``'s answer for a LightningModule: AdamW on its parameters and the schedule
+    """``configure_optimizers``'s answer for a LightningModule: AdamW on its parameters (its fused kernel
+    when ``optim.fused``, except under a gradient scaler) and the schedule
     (a :class:`FractionSchedule` stepped after every optimiser step when ``schedule.by_fraction``, with a
     ``lr schedule:`` line at each stage change; else :class:`MultiStepSchedule` on steps or epochs)."""
     optimizer = torch.optim.AdamW(module.parameters(), lr=optim.lr, weight_decay=optim.weight_decay,
-                                  betas=tuple(optim.betas))
+                                  betas=tuple(optim.betas), fused=optim.fused and not _grad_scaler(module))
     if schedule.by_fraction:
         scheduler = FractionSchedule(optimizer, schedule, lambda: budget_fraction(module._trainer),
                                      lambda stage, f, lrs: log_stage(module._trainer, stage, f, lrs))
