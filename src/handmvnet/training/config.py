@@ -200,7 +200,7 @@ class TrainerConfig:
     #: also write ``last.ckpt`` every this many optimiser steps (0 = only at validation / epoch end)
     checkpoint_every_n_steps: int = 0
     #: train the convolutions in channels_last (NHWC) memory: the quick start's steps ~15 % faster on a
-    #: 2-core AVX2 CPU (benchmarks/bench_train_step.py); checkpoints are written in the usual layout either way
+    #: 2-core AVX2 CPU (benchmarks/bench_train_step.py); checkpoints keep the usual layout either way
     channels_last: bool = True
 
 
