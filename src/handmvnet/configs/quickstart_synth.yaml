@@ -48,15 +48,17 @@ data:
   # from the fusion only (their 2D labels still train the backbone and the 2D head:
   # `supervise_dropped`), and the last learning-rate stage (from 89 % of the budget) trains on the full
   # rig. Measured (15 min, 300 test samples, MPJPE_rel / PA mm; HandMvNet, DLT of its 2D; README):
-  #   2-core AMD EPYC, 4,891 steps: 4 views 37.4 / 29.3 (40.1 / 32.7), 3 views 40.5 / 29.2 (42.1 / 32.8),
-  #     2 views 45.5 / 29.5 (47.0 / 33.0); without dropout (and one loader
-  #     worker, no cache) 4,742 steps, 4 views 36.5 / 28.6
-  #   1 core each, side by side: this config 40.0 / 30.5 at 4 views, 50.0 at 2 (DLT 49.9); without
-  #     dropout 39.0 / 30.3; prob 0.25 38.8 / 30.6, 49.9 at 2 (DLT 47.9); prob 0.5 with until_frac 0.74
-  #     39.6 / 30.4, 51.5 at 2 (DLT 50.2); prob 0.25 on 2 cores (4,349 steps): 37.3 / 28.7 at 4 views,
-  #     46.0 at 2 (DLT 45.7)
-  #   also tried (2 cores): every sample fused twice from one backbone pass, all views and a subset,
-  #     both 3D losses: 18 % fewer steps and 38.0 / 29.5 at 4 views, so not kept
+  #   2-core AMD EPYC, 5,911 steps: 4 views 36.4 / 28.4 (38.7 / 32.1), 3 views 39.0 / 28.5 (40.5 / 32.3),
+  #     2 views 43.6 / 28.7 (44.9 / 32.5); seed 1, 5,291 steps: 36.8 / 28.7, 39.5 (41.0), 44.5 (45.4);
+  #     the config before view dropout (no dropout, NCHW, unfused
+  #     AdamW, one loader worker, no cache) 20 min later, 3,995 steps: 37.4 / 29.0, 54.2, 66.9
+  #   1 core each, side by side: this config 38.0 / 29.6 at 4 views, 46.3 at 2 (DLT 47.6); the config
+  #     before 38.1 / 29.5 at 4 views, 62.2 at 2
+  #   earlier, without channels_last and fused AdamW (so fewer steps): 4,891 steps 37.4 / 29.3 at 4
+  #     views, without dropout 4,742 steps 36.5 / 28.6 (dropout costs ~1 mm at 4 views at equal steps);
+  #     1 core: prob 0.25 38.8 / 30.6 at 4 views but 49.9 at 2 (DLT 47.9), until_frac 0.74 39.6 / 30.4,
+  #     51.5 at 2 (DLT 50.2); every sample fused twice from one backbone pass (all views and a subset,
+  #     both 3D losses): 18 % fewer steps and 38.0 / 29.5 at 4 views, so not kept
   view_dropout: {enabled: true, min_views: 2, prob: 0.5, supervise_dropped: true, until_frac: 0.89}
 # the paper's weights (10 heatmap, 1 3D in mm, 1 G2D, 0.5 P2D) but 5 on the 2D L1: from random weights
 # the 3D losses otherwise outweigh the 2D head (at step 1800: val 2D L1 5.42 px vs 5.95, MPJPE 42.0 mm vs
