@@ -1,6 +1,7 @@
 """Training's speed settings change how, not what: channels_last (NHWC) convolutions give the NCHW
 losses and gradients and write checkpoints in the usual layout; AdamW's fused kernel is used unless a
-gradient scaler (16-mixed) needs Lightning to unscale before clipping."""
+gradient scaler (16-mixed) needs Lightning to unscale before clipping, and clipping with it is the same as
+Lightning's."""
 
 from __future__ import annotations
 
@@ -94,3 +95,39 @@ def test_adamw_is_fused_except_under_a_gradient_scaler():
     module.trainer = pl.Trainer(accelerator="cpu", devices=1, precision="bf16-mixed", logger=False,
                                 enable_checkpointing=False, enable_progress_bar=False)
     assert optimizer_and_schedule(module, cfg.optim, cfg.schedule)["optimizer"].defaults["fused"] is True
+
+
+def test_a_bf16_mixed_run_with_clipping_trains_with_fused_adamw(synth, tmp_path):
+    """Lightning's mixed-precision plugin refuses to clip for any optimiser that unscales internally, even
+    where nothing is scaled (bf16): the modules clip a fused AdamW's gradients themselves."""
+    spec = prepare_run(CONFIG, [*TINY, f"data.root={synth}", "trainer.max_steps=2", "data.batch_size=2",
+                                "trainer.precision=bf16-mixed", "trainer.gradient_clip_val=0.5"],
+                       out=tmp_path)
+    trainer = fit(spec)
+    assert trainer.global_step == 2
+    assert trainer.optimizers[0].defaults["fused"] is True
+
+
+@pytest.mark.parametrize("algorithm", ["norm", "value"])
+def test_fused_clipping_equals_lightnings_own(algorithm):
+    grads = []
+    for fused in (True, False):
+        cfg = TrainConfig(model="cpu_tiny")
+        cfg.optim.fused = fused
+        torch.manual_seed(0)
+        module = HandMvNetModule(resolve_model_config("cpu_tiny"), cfg)
+        module.trainer = pl.Trainer(accelerator="cpu", devices=1, precision="32-true", logger=False,
+                                    enable_checkpointing=False, enable_progress_bar=False)
+        optimizer = optimizer_and_schedule(module, cfg.optim, cfg.schedule)["optimizer"]
+        assert optimizer.defaults["fused"] is fused
+        torch.manual_seed(1)
+        for p in module.parameters():
+            p.grad = torch.randn_like(p) * 0.05
+        module.configure_gradient_clipping(optimizer, 0.02 if algorithm == "value" else 1.0, algorithm)
+        grads.append(torch.cat([p.grad.flatten() for p in module.parameters()]))
+    fused_grad, lightning_grad = grads
+    if algorithm == "norm":
+        assert float(lightning_grad.norm()) == pytest.approx(1.0, rel=1e-4)  # the clipping did happen
+    else:
+        assert float(lightning_grad.abs().max()) == pytest.approx(0.02, rel=1e-6)
+    torch.testing.assert_close(fused_grad, lightning_grad, rtol=1e-5, atol=1e-7)

@@ -253,6 +253,11 @@ class KeypointFusionModule(pl.LightningModule):
 
         return optimizer_and_schedule(self, self.cfg.optim, self.cfg.schedule)
 
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
+        from .schedule import clip_gradients
+
+        clip_gradients(self, optimizer, gradient_clip_val, gradient_clip_algorithm)
+
     def on_train_start(self) -> None:
         from .schedule import log_initial_stage
 

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from .config import TrainConfig, config_to_dict, resolve_loss
 from .losses import compute_losses, mpjpe_mm
-from .schedule import budget_fraction, log_initial_stage, optimizer_and_schedule
+from .schedule import budget_fraction, clip_gradients, log_initial_stage, optimizer_and_schedule
 
 
 def _rng_state() -> dict[str, Any]:
@@ -145,6 +145,9 @@ class HandMvNetModule(pl.LightningModule):
     # -- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):
         return optimizer_and_schedule(self, self.optim_cfg, self.schedule_cfg)
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
+        clip_gradients(self, optimizer, gradient_clip_val, gradient_clip_algorithm)
 
     def on_train_start(self) -> None:
         log_initial_stage(self)

@@ -190,6 +190,24 @@ def _grad_scaler(module: Any) -> bool:
     return getattr(plugin, "scaler", None) is not None
 
 
+def clip_gradients(module: Any, optimizer: Any, clip_val: float | None, algorithm: Any) -> None:
+    """``configure_gradient_clipping`` of the training modules: Lightning's own clipping, except for a fused
+    AdamW, which Lightning's mixed-precision plugin refuses to clip (it reads "unscales internally" as "the
+    gradients are scaled") even under ``bf16-mixed``, where nothing is scaled; fused is never used under a
+    gradient scaler (:func:`optimizer_and_schedule`), so there the gradients are clipped as they are, with
+    the same norm or value clipping."""
+    if not getattr(optimizer, "defaults", {}).get("fused"):
+        module.clip_gradients(optimizer, gradient_clip_val=clip_val, gradient_clip_algorithm=algorithm)
+        return
+    if not clip_val:
+        return
+    params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+    if str(getattr(algorithm, "value", algorithm) or "norm") == "value":
+        torch.nn.utils.clip_grad_value_(params, clip_val)
+    else:
+        torch.nn.utils.clip_grad_norm_(params, clip_val)
+
+
 def optimizer_and_schedule(module: Any, optim: OptimConfig, schedule: ScheduleConfig) -> dict[str, Any]:
     """``configure_optimizers``'s answer for a LightningModule: AdamW on its parameters (its fused kernel
     when ``optim.fused``, except under a gradient scaler) and the schedule
