@@ -62,15 +62,19 @@ def main() -> None:
             m = copy.deepcopy(base).train()
             if layout == "channels_last":
                 m.model.to(memory_format=torch.channels_last)
-            opt = torch.optim.AdamW(m.parameters(), lr=spec.cfg.optim.lr, fused=fused)
+            opt = torch.optim.AdamW(m.parameters(), lr=spec.cfg.optim.lr,
+                                    weight_decay=spec.cfg.optim.weight_decay, fused=fused)
             cases[(layout, "fused" if fused else "foreach")] = (m, opt)
+
+    clip = spec.cfg.trainer.gradient_clip_val
 
     def step(m: HandMvNetModule, opt: torch.optim.Optimizer, b: dict) -> None:
         out = m(b, b.get("fusion_mask"))
         loss = compute_losses(out, b, m.loss_cfg)["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+        if clip:  # the config's clipping (Lightning's default: by norm)
+            torch.nn.utils.clip_grad_norm_(m.parameters(), clip)
         opt.step()
 
     times: dict[tuple[str, str], list[float]] = {k: [] for k in cases}
