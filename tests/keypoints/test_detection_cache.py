@@ -200,3 +200,40 @@ def test_mediapipe_config_trains_on_a_cache(dataset, tmp_path, capsys):
         torch.from_numpy(c.cam_from_ref[:3]).float(),
     )
     assert torch.isfinite(out.joints).all()
+
+
+def test_detector_3d_hands_travel_with_their_views(dataset, tmp_path):
+    root, _, pts = dataset
+    labels = read_labels(root)
+    n, v = pts.shape[:2]
+    # a "detector" whose 3D hand is the true hand in each camera's frame, shifted to its own origin
+    cam = np.einsum("nvij,nkj->nvki", labels.cam_from_ref[..., :3, :3], labels.joints_ref)
+    cam = cam + labels.cam_from_ref[:, :, None, :3, 3] + 0.3
+    world = np.where(np.isfinite(pts).all(-1)[..., None], cam, np.nan)
+    det = Detections(labels.keys, pts, np.where(np.isfinite(pts).all(-1), 1.0, 0.0), detector="projections",
+                     joints_3d=world)
+    save_detections(tmp_path / "d.npz", det)
+    path = tmp_path / "cache.npz"
+    assert main(["keypoints", "detect", "--data", str(root), "--detections", str(tmp_path / "d.npz"),
+                 "--out", str(path)]) == 0
+    c = load_detection_cache(path)
+    np.testing.assert_allclose(c.joints_3d, world, atol=1e-6)  # float32 storage; NaN in the same places
+    b = cache_batch([c], np.random.default_rng(0), 30, 3)
+    # in every batch view, turning the 3D hand back into view 0's frame gives the batch's joints' shape
+    rot = b["cam_from_ref"][..., :3, :3].double()
+    back = b["joints_3d"].double() @ rot  # row vectors: camera → view 0 axes
+    seen = torch.isfinite(b["joints_2d"]).all(-1).all(-1)
+    assert torch.equal(torch.isfinite(b["joints_3d"]).all(-1).all(-1), seen)
+    rel = back - back[..., :1, :]
+    err = (rel - b["joints_rel"].double()[:, None]).norm(dim=-1).amax(-1)
+    assert seen.any() and err[seen].max() < 1e-4
+    # generated samples have none
+    cfg = GeneratorConfig(error_model=None, pose_pool=16, rig_pool=4, detections=[str(path)],
+                          detections_fraction=0.5)
+    g = KeypointBatchGenerator(cfg, seed=0).batch(8, 3)
+    assert torch.isnan(g["joints_3d"][4:]).all() and torch.isfinite(g["joints_3d"][:4]).any()
+    # a wrong joints_3d is one line naming it
+    good = dict(np.load(path))
+    np.savez(tmp_path / "bad.npz", **{**good, "joints_3d": good["joints_3d"][..., :2]})
+    with pytest.raises(InputError, match="'joints_3d' must be"):
+        load_detection_cache(tmp_path / "bad.npz")

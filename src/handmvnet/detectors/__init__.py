@@ -24,6 +24,7 @@ from .base import (
     detection_boxes,
     select_hand,
     stack_detections,
+    stack_joints_3d,
 )
 from .multiview import TriangulatedHand, detect_and_triangulate, triangulate_detections, triangulate_joints
 
@@ -49,5 +50,6 @@ def build_detector(name: str = "mediapipe", model: str | Path | None = None, **o
 __all__ = [
     "DETECTORS", "SIDES", "HandDetection", "HandDetector", "TriangulatedHand", "build_detector",
     "detect_and_triangulate", "detect_views", "detection_boxes", "select_hand", "stack_detections",
+    "stack_joints_3d",
     "triangulate_detections", "triangulate_joints",
 ]

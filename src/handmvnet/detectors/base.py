@@ -41,6 +41,10 @@ class HandDetection:
         side_score: probability in [0.5, 1] that ``side`` is right (the detector's handedness score).
         score: hand-level confidence in [0, 1] (implementation-defined; higher is better).
         box: (4,) float64 xyxy pixels, the tight bounding box of ``joints_2d``.
+        joints_3d: (J, 3) float64 metres or None: the detector's own metric 3D hand where it gives one
+            (MediaPipe's world landmarks), in the camera's axes (x right, y down, z away from the camera),
+            origin wherever the detector puts it (MediaPipe: the hand's approximate centre). Its shape,
+            not its position, is the information.
     """
 
     joints_2d: np.ndarray
@@ -49,6 +53,7 @@ class HandDetection:
     side_score: float
     score: float
     box: np.ndarray
+    joints_3d: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         j = np.asarray(self.joints_2d, np.float64)
@@ -61,6 +66,11 @@ class HandDetection:
         object.__setattr__(self, "joints_2d", j)
         object.__setattr__(self, "confidence", c)
         object.__setattr__(self, "box", np.asarray(self.box, np.float64).reshape(4))
+        if self.joints_3d is not None:
+            w = np.asarray(self.joints_3d, np.float64)
+            if w.shape != (NUM_JOINTS, 3):
+                raise ValueError(f"joints_3d must be ({NUM_JOINTS}, 3), got {w.shape}")
+            object.__setattr__(self, "joints_3d", w)
 
     def probability_of(self, side: str) -> float:
         """Probability that this hand is ``side`` according to the detector's handedness score."""
@@ -167,6 +177,16 @@ def stack_detections(detections: Sequence[HandDetection | None], side: str | Non
             pts[i] = d.joints_2d
             conf[i] = d.confidence * (1.0 if side is None else d.probability_of(side))
     return pts, conf
+
+
+def stack_joints_3d(detections: Sequence[HandDetection | None]) -> np.ndarray:
+    """(V, J, 3) the detectors' own metric 3D hands (:attr:`HandDetection.joints_3d`), NaN for a view
+    without a detection or without one: what a keypoint-fusion model with ``use_world`` takes."""
+    out = np.full((len(detections), NUM_JOINTS, 3), np.nan)
+    for i, d in enumerate(detections):
+        if d is not None and d.joints_3d is not None:
+            out[i] = d.joints_3d
+    return out
 
 
 def detection_boxes(detections: Sequence[HandDetection | None], scale: float = 2.0) -> np.ndarray:

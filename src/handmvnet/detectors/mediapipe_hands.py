@@ -18,6 +18,8 @@ What MediaPipe gives and how it is turned into a :class:`HandDetection`:
   task). ``score`` is the handedness score (a detected hand passed ``min_hand_presence_confidence``);
   per-joint ``confidence`` is 1 for joints inside the searched region and ``outside_confidence`` for
   joints the model extrapolated beyond it.
+* Metric 3D: the Tasks result's world landmarks (metres, origin at the hand's approximate centre, the
+  camera's axes) become :attr:`HandDetection.joints_3d`; the keypoint fusion can use their shape.
 * Detection in a box: the square of side ``box_scale`` × the box's larger side around the box centre is
   cut out (zero padding outside the image) and resized to ``crop_size`` pixels, MediaPipe runs on that
   crop and the points are mapped back (:mod:`handmvnet.geometry.crops`). It finds hands too small for the
@@ -154,7 +156,8 @@ class MediaPipeHandDetector(HandDetector):
         sq = torch.from_numpy(square)
         for d in dets:
             pts = img_from_crop(torch.from_numpy(d.joints_2d), sq, s).numpy()
-            out.append(HandDetection(pts, d.confidence, d.side, d.side_score, d.score, tight_box(pts)))
+            out.append(HandDetection(pts, d.confidence, d.side, d.side_score, d.score, tight_box(pts),
+                                     d.joints_3d))
         return out
 
     def _run(self, image: np.ndarray) -> list[HandDetection]:
@@ -168,9 +171,15 @@ class MediaPipeHandDetector(HandDetector):
             result = self._landmarker.detect(mp_image)
         h, w = image.shape[:2]
         dets = []
-        for landmarks, categories in zip(result.hand_landmarks, result.handedness):
+        world_all = list(getattr(result, "hand_world_landmarks", None) or [])
+        for i, (landmarks, categories) in enumerate(zip(result.hand_landmarks, result.handedness)):
             if len(landmarks) != NUM_JOINTS or not categories:
                 continue
+            world = None
+            if i < len(world_all) and len(world_all[i]) == NUM_JOINTS:
+                world = np.array([[lm.x, lm.y, lm.z] for lm in world_all[i]], np.float64)
+                if not np.isfinite(world).all():
+                    world = None
             xy = np.array([[lm.x, lm.y] for lm in landmarks], np.float64)
             pts = xy * np.array([w, h]) - 0.5
             inside = ((xy >= 0) & (xy <= 1)).all(-1)
@@ -182,7 +191,7 @@ class MediaPipeHandDetector(HandDetector):
                 label = "left" if label == "right" else "right"
             score = float(categories[0].score if categories[0].score is not None else 0.5)
             side_score = min(max(score, 0.5), 1.0)
-            dets.append(HandDetection(pts, conf, label, side_score, side_score, tight_box(pts)))
+            dets.append(HandDetection(pts, conf, label, side_score, side_score, tight_box(pts), world))
         dets.sort(key=lambda d: -d.score)
         return dets
 

@@ -70,6 +70,7 @@ from ..detectors import (
     detection_boxes,
     select_hand,
     stack_detections,
+    stack_joints_3d,
     triangulate_detections,
     triangulate_joints,
 )
@@ -194,7 +195,8 @@ class InferRun:
         cfw = c.cam_from_world
         K = c.K if (cfw is not None or self.fusion.config.use_camera) else None
         hands = fuse_keypoints(self.fusion, pts, conf, K, None if K is None else c.dist, cfw,
-                               hand_model=self.hand_model, device=self.device).numpy(0)
+                               hand_model=self.hand_model, device=self.device,
+                               joints_3d=stack_joints_3d(dets)).numpy(0)
         res = {"joints_2d": pts, "boxes": detection_boxes(dets), "joints_rel": hands["joints_rel"],
                "views_found": hands["view_mask"]}
         if cfw is not None:

@@ -25,7 +25,7 @@ def benchmark_pipeline(
     ``fps``."""
     import torch
 
-    from ..detectors import detect_views, stack_detections
+    from ..detectors import detect_views, stack_detections, stack_joints_3d
     from .fuse import fuse_keypoints
 
     use_ext = model.config.use_extrinsics
@@ -36,9 +36,11 @@ def benchmark_pipeline(
             K, dist = np.asarray(s["intrinsics"])[views], np.asarray(s["dist"])[views]
             cfw = np.asarray(s["cam_from_ref"])[views]
             t0 = time.perf_counter()
-            pts, conf = stack_detections(detect_views(detector, images, None, side=side))
+            dets = detect_views(detector, images, None, side=side)
+            pts, conf = stack_detections(dets)
             t1 = time.perf_counter()
-            fused = fuse_keypoints(model, pts, conf, K, dist, cfw if use_ext else None)
+            fused = fuse_keypoints(model, pts, conf, K, dist, cfw if use_ext else None,
+                                   joints_3d=stack_joints_3d(dets))
             t2 = time.perf_counter()
             if hand_model is not None:
                 from ..predictor import mesh_of

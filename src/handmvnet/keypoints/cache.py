@@ -22,7 +22,8 @@ File (``.npz``, no pickles): the detections file of :mod:`.data` (``keys``, ``jo
 
 A cache batch (:func:`cache_batch`) has the keys and meaning of a generated one: each sample is a random
 subset of its views in random order (the first becomes view 0; frames and joints re-expressed in it), so
-one rendered sample gives many training inputs.
+one rendered sample gives many training inputs. A cache may also hold the detector's own 3D hands
+(``joints_3d``, :mod:`.data`); a batch has them as ``joints_3d`` (NaN where a view has none).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from torch import Tensor
 
 from ..errors import InputError
 from ..skeleton import NUM_JOINTS
-from .data import Detections, Labels
+from .data import Detections, Labels, _optional_arrays
 
 #: The label arrays a cache holds on top of a detections file.
 LABEL_KEYS = ("joints_ref", "intrinsics", "dist", "cam_from_ref", "image_size")
@@ -55,6 +56,7 @@ class DetectionCache:
     cam_from_ref: np.ndarray
     image_size: np.ndarray
     detector: str = ""
+    joints_3d: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -76,7 +78,7 @@ def save_detection_cache(path: str | Path, labels: Labels, det: Detections) -> P
     n = len(labels)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    extra = {} if det.side is None else {"side": np.asarray(det.side[:n]).astype(str)}
+    extra = _optional_arrays(det, n)
     np.savez_compressed(
         path,
         keys=np.array(labels.keys, dtype=str),
@@ -130,7 +132,8 @@ def load_detection_cache(path: str | Path) -> DetectionCache:
         raise InputError(f"'cam_from_ref' of view 0 must be the identity (off by {eye:.3g})", path)
     if not (arrays["intrinsics"][..., 0, 0] > 0).all() or not (arrays["image_size"] >= 1).all():
         raise InputError("non-positive focal lengths or image sizes", path)
-    return DetectionCache(det.keys, det.joints_2d, det.confidence, detector=det.detector, **arrays)
+    return DetectionCache(det.keys, det.joints_2d, det.confidence, detector=det.detector,
+                          joints_3d=det.joints_3d, **arrays)
 
 
 def load_caches(paths: list[str]) -> list[DetectionCache]:
@@ -149,7 +152,9 @@ def cache_batch(
     pick = rng.integers(0, sizes.sum(), batch_size)
     which = np.searchsorted(np.cumsum(sizes), pick, side="right")
     rows = pick - np.concatenate([[0], np.cumsum(sizes)[:-1]])[which]
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("pts", "conf", "K", "dist", "cfr", "size", "joints")}
+    out: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("pts", "conf", "K", "dist", "cfr", "size", "joints", "world")
+    }
     for ci, i in zip(which, rows):
         c = caches[int(ci)]
         vc = c.num_views
@@ -171,6 +176,9 @@ def cache_batch(
         out["cfr"].append(cam_from_new)
         out["size"].append(c.image_size[i, sel])
         out["joints"].append(c.joints_ref[i] @ new_ref_from_old[:3, :3].T + new_ref_from_old[:3, 3])
+        nan = np.full((num_views, NUM_JOINTS, 3), np.nan)
+        out["world"].append(nan if c.joints_3d is None else np.where(have[:, None, None], c.joints_3d[i, sel],
+                                                                     np.nan))
 
     def t(key: str) -> Tensor:
         return torch.from_numpy(np.stack(out[key]).astype(np.float32))
@@ -189,4 +197,5 @@ def cache_batch(
         "joints_rel": joints - joints[:, :1],
         "valid": found.any(1),
         "found": found,
+        "joints_3d": t("world"),
     }

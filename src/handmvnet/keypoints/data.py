@@ -6,7 +6,9 @@ metres; 2D distorted full-image pixels.
 Detections file (``detections.npz``, no pickles; the layout ``handmvnet baseline`` writes and reads, so
 either command can reuse the other's): ``keys`` (N,) str, ``joints_2d`` (N, V, J, 2) float (NaN = not
 found), ``confidence`` (N, V, J) (0 = not found), optional ``side`` (N, V) str ("" = not found),
-``side_score`` (N, V), ``detector`` 0-d str.
+``side_score`` (N, V), optional ``joints_3d`` (N, V, J, 3) m (the detector's own metric 3D hand in each
+camera's axes, NaN where not found or not given: :attr:`handmvnet.detectors.HandDetection.joints_3d`),
+``detector`` 0-d str.
 """
 
 from __future__ import annotations
@@ -46,13 +48,15 @@ class Labels:
 @dataclass
 class Detections:
     """Per-view detections of N samples: ``keys``; ``joints_2d`` (N, V, J, 2) px, NaN where not found;
-    ``confidence`` (N, V, J), 0 there; ``side`` (N, V) str or None; ``detector`` a description."""
+    ``confidence`` (N, V, J), 0 there; ``side`` (N, V) str or None; ``detector`` a description;
+    ``joints_3d`` (N, V, J, 3) the detector's metric 3D hands or None (module docstring)."""
 
     keys: list[str]
     joints_2d: np.ndarray
     confidence: np.ndarray
     side: np.ndarray | None = None
     detector: str = ""
+    joints_3d: np.ndarray | None = None
 
     @property
     def found(self) -> np.ndarray:
@@ -67,6 +71,7 @@ class Detections:
             self.confidence[:, views],
             None if self.side is None else self.side[:, views],
             self.detector,
+            None if self.joints_3d is None else self.joints_3d[:, views],
         )
 
 
@@ -144,7 +149,7 @@ def detect_split(
 
     from ..detectors import detect_views
 
-    samples, pts, conf, sides = [], [], [], []
+    samples, pts, conf, sides, world = [], [], [], [], []
     n = None if limit is None else limit
     for s in tqdm(
         iter_samples(data, format, split, views, n), desc="detecting", unit="sample", disable=not progress
@@ -153,6 +158,8 @@ def detect_split(
         pts.append(np.stack([f.joints_2d if f else np.full((NUM_JOINTS, 2), np.nan) for f in found]))
         conf.append(np.stack([f.confidence if f else np.zeros(NUM_JOINTS) for f in found]))
         sides.append([f.side if f else "" for f in found])
+        world.append(np.stack([f.joints_3d if f is not None and f.joints_3d is not None
+                               else np.full((NUM_JOINTS, 3), np.nan) for f in found]))
         s = dict(s)
         s["images"] = [np.empty((im.shape[0], im.shape[1], 0), np.uint8) for im in s["images"]]
         samples.append(s)
@@ -163,6 +170,7 @@ def detect_split(
         np.stack(conf),
         np.array(sides, dtype=str),
         getattr(detector, "name", type(detector).__name__),
+        np.stack(world) if np.isfinite(np.stack(world)).any() else None,
     )
     return labels, det
 
@@ -171,7 +179,7 @@ def save_detections(path: str | Path, det: Detections) -> Path:
     """Write a detections file (module docstring)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    extra = {} if det.side is None else {"side": det.side.astype(str)}
+    extra = _optional_arrays(det, len(det.keys))
     np.savez_compressed(
         path,
         keys=np.array(det.keys, dtype=str),
@@ -183,11 +191,21 @@ def save_detections(path: str | Path, det: Detections) -> Path:
     return path
 
 
+def _optional_arrays(det: Detections, n: int) -> dict[str, np.ndarray]:
+    """The optional arrays of a detections file (module docstring), first ``n`` samples."""
+    extra = {}
+    if det.side is not None:
+        extra["side"] = np.asarray(det.side[:n]).astype(str)
+    if det.joints_3d is not None:
+        extra["joints_3d"] = np.asarray(det.joints_3d[:n], np.float32)
+    return extra
+
+
 def load_detections(path: str | Path, labels: Labels | None = None) -> Detections:
     """Read a detections file; with ``labels``, check it holds the same samples (keys) and views."""
     from ..io import load_npz
 
-    d = load_npz(path, ["keys", "joints_2d", "confidence"], ["side", "detector"])
+    d = load_npz(path, ["keys", "joints_2d", "confidence"], ["side", "detector", "joints_3d"])
     keys = [str(k) for k in d["keys"]]
     pts, conf = np.asarray(d["joints_2d"], np.float64), np.asarray(d["confidence"], np.float64)
     n = len(keys)
@@ -197,6 +215,15 @@ def load_detections(path: str | Path, labels: Labels | None = None) -> Detection
         raise InputError(f"'confidence' must be {pts.shape[:3]}, got {conf.shape}", path)
     if np.isinf(pts).any() or not np.isfinite(conf).all():
         raise InputError("infinite 2D points or non-finite confidences", path)
+    world = None
+    if "joints_3d" in d:
+        world = np.asarray(d["joints_3d"])
+        if world.dtype.kind != "f" or world.shape != (*pts.shape[:3], 3):
+            raise InputError(f"'joints_3d' must be float {(*pts.shape[:3], 3)}, got {world.dtype} "
+                             f"{world.shape}", path)
+        if np.isinf(world).any():
+            raise InputError("'joints_3d' has infinite values", path)
+        world = world.astype(np.float64)
     if labels is not None:
         if keys[: len(labels)] != labels.keys:
             raise InputError("its samples are not those of this split (keys differ)", path)
@@ -205,6 +232,7 @@ def load_detections(path: str | Path, labels: Labels | None = None) -> Detection
         m = len(labels)
         pts, conf, keys = pts[:m], conf[:m], keys[:m]
         side = d["side"][:m] if "side" in d else None
+        world = None if world is None else world[:m]
     else:
         side = d.get("side")
-    return Detections(keys, pts, conf, side, str(d.get("detector", "")))
+    return Detections(keys, pts, conf, side, str(d.get("detector", "")), world)

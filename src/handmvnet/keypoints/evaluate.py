@@ -99,6 +99,7 @@ def compare_methods(
             labels.intrinsics,
             labels.dist,
             labels.cam_from_ref if cams else None,
+            joints_3d=det.joints_3d,
         )
         rel = f.joints_rel.double().numpy()
         methods["fusion"] = {

@@ -78,6 +78,7 @@ def fuse_keypoints(
     hand_model: nn.Module | None = None,
     batch_size: int = 256,
     device: str | torch.device = "cpu",
+    joints_3d: Any = None,
 ) -> FusedHands:
     """Fuse per-view 2D detections into 3D hands.
 
@@ -92,6 +93,9 @@ def fuse_keypoints(
             ``use_extrinsics`` and for the absolute hand. View 0 is the reference view.
         hand_model: a hand model (``handmvnet.handmodel.load_hand_model``) for meshes, or None.
         batch_size: frames per network call.
+        joints_3d: (B, V, J, 3) / (V, J, 3) the detector's own metric 3D hands in each camera's axes
+            (``handmvnet.detectors.stack_joints_3d``; NaN where a view has none), used by models with
+            ``use_world`` (such a model still runs without them, less accurately).
 
     Returns:
         :class:`FusedHands` (batch dimension B = 1 when the inputs had none).
@@ -130,6 +134,7 @@ def fuse_keypoints(
         arg(cam_from_world, "cam_from_world", (4, 4)),
     )
     c = model.config
+    world = arg(joints_3d, "joints_3d", (NUM_JOINTS, 3)) if getattr(c, "use_world", False) else None
     if c.use_camera and K is None:
         raise InputError(f"this model ({c.name}) needs the cameras' intrinsics")
     if c.use_extrinsics and cfw is None:
@@ -148,6 +153,7 @@ def fuse_keypoints(
             None if K is None else K[sl].float(),
             None if d is None else d[sl].float(),
             None if cam_from_ref is None else cam_from_ref[sl].float(),
+            None if world is None else world[sl].float(),
         )
         rel.append(out.joints.float().cpu())
     joints_rel = torch.cat(rel) if rel else torch.zeros(0, NUM_JOINTS, 3)

@@ -41,6 +41,7 @@ from torch import Tensor
 
 from ..errors import ConfigError
 from ..geometry.projection import invert_rigid, transform_points
+from ..skeleton import NUM_JOINTS
 from ..synth.rigs import TARGET, random_rig
 from .cache import cache_batch, load_caches
 from .error_model import DetectorErrorModel, load_error_model, simulate_detections
@@ -188,11 +189,14 @@ class KeypointBatchGenerator:
         if n_real:  # a cache sample's "world" is its view 0's frame
             r = cache_batch(self.caches, rng, n_real, v)
             keys = ("joints_2d", "confidence", "found", "intrinsics", "dist", "cam_from_ref", "image_size")
-            parts.append([r[k] if k == "found" else r[k].double() for k in keys] + [r["joints_ref"].double()])
-        if batch_size > n_real:
-            parts.append(list(self._generate(batch_size - n_real, v)))
-        pts, conf, found, K, dist, cfw, size, joints_world = (
-            torch.cat([p[i] for p in parts]) for i in range(8)
+            parts.append([r[k] if k == "found" else r[k].double() for k in keys]
+                         + [r["joints_ref"].double(), r["joints_3d"].double()])
+        if batch_size > n_real:  # generated detections have no detector 3D hands
+            gen = list(self._generate(batch_size - n_real, v))
+            parts.append(gen + [torch.full((batch_size - n_real, v, NUM_JOINTS, 3), float("nan"),
+                                           dtype=torch.float64)])
+        pts, conf, found, K, dist, cfw, size, joints_world, world = (
+            torch.cat([p[i] for p in parts]) for i in range(9)
         )
         if c.extra_joint_dropout > 0:
             drop = torch.from_numpy(rng.random(conf.shape) < c.extra_joint_dropout)
@@ -204,6 +208,7 @@ class KeypointBatchGenerator:
             )
             roll = (torch.arange(v)[None] + first[:, None]) % v  # the first detected view becomes view 0
             pts, conf, found = _take(pts, roll), _take(conf, roll), _take(found, roll)
+            world = _take(world, roll)
             K, dist, cfw, size = _take(K, roll), _take(dist, roll), _take(cfw, roll), _take(size, roll)
             valid = found[:, 0]
         else:
@@ -222,6 +227,7 @@ class KeypointBatchGenerator:
             "joints_rel": (joints_ref - joints_ref[:, :1]).float(),
             "valid": valid,
             "found": found,
+            "joints_3d": world.float(),
         }
 
 

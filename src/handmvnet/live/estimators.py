@@ -49,7 +49,14 @@ import numpy as np
 import torch
 
 from ..codec import InputSpec, make_crops
-from ..detectors import HandDetection, HandDetector, detect_views, detection_boxes, stack_detections
+from ..detectors import (
+    HandDetection,
+    HandDetector,
+    detect_views,
+    detection_boxes,
+    stack_detections,
+    stack_joints_3d,
+)
 from ..detectors.multiview import THRESHOLD_PX, triangulate_joints
 from ..errors import InputError
 from ..inference.cameras import Cameras
@@ -196,7 +203,7 @@ class FusionEstimator:
         t1 = time.perf_counter()
         K = None if cfw is None and not cfg.use_camera else cameras.K
         hands = fuse_keypoints(self.model, pts, conf, K, None if K is None else cameras.dist, cfw,
-                               device=self.device)
+                               device=self.device, joints_3d=stack_joints_3d(dets))
         t2 = time.perf_counter()
         ms = {"detector": (t1 - t0) * 1e3, "fusion": (t2 - t1) * 1e3}
         if not bool(hands.covered[0]):

@@ -160,7 +160,9 @@ class KeypointFusionConfig:
     ``residual``: the decoder predicts the hint's correction; ``global_hidden`` > 0: a second
     correction of the whole hinted hand at once, an MLP 63 → H → H → 63 on the hint (the *global
     branch*, zero at the start like the decoder); ``hand_context``: the whole hint in every
-    token. ``side``: the hand side it was trained for (the generator draws right hands).
+    token. ``use_world``: tokens (and the global branch) also get the detector's own metric 3D hand of
+    each view (MediaPipe's world landmarks, :mod:`.keypoint_fusion`). ``side``: the hand side it was
+    trained for (the generator draws right hands).
     """
 
     kind: Literal["keypoint_fusion"] = KIND
@@ -177,6 +179,7 @@ class KeypointFusionConfig:
     residual: bool = True
     hand_context: bool = False
     global_hidden: int = 0
+    use_world: bool = False
     side: Literal["right"] = "right"
     fusion: FusionConfig = field(
         default_factory=lambda: FusionConfig(layers=3, heads=4, head_dim=16, ff_dim=128, dropout=0.0)

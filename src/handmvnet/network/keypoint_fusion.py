@@ -40,7 +40,17 @@ residual (hint)              2   the hint reprojected into this view minus the d
                                  joint extent (clipped to ±1): how much this view disagrees
 framed (hint)                1   1 when the hand frame is the hint's palm frame
 context (``hand_context``)  84   the whole hint (63) and its missing flags (21), in every token
+world (``use_world``)        4   the detector's own metric 3D joint of this view (MediaPipe's world
+                                 landmarks, ``joints_3d``), centred on its mean; with extrinsics turned
+                                 into the hand frame and aligned (rotation and scale) to the hint, without
+                                 them in the view's camera axes; then a missing flag (1 and zeros where
+                                 the view has none)
 =========================  ====  =======================================================================
+
+A detector's 3D hand is a second opinion on the hand's shape that triangulation throws away: one view's
+world landmarks miss the true shape by about as much as the triangulated hand does (PA-MPJPE 19 against
+18 mm on MediaPipe's detections of renders), with errors of their own. With ``use_world`` the global
+branch also sees the mean aligned world hand of the views that have one.
 
 The anchor a is the mean triangulated joint, or, where no joint was triangulated (a single view), the
 point on the first seen view's mean ray at the depth where a hand of :data:`HAND_EXTENT_M` spans the
@@ -84,7 +94,8 @@ from .fusion import MultiViewFusion
 def feature_dim(config: KeypointFusionConfig) -> int:
     """F: the number of raw token features of ``config`` (the table of the module docstring)."""
     hint = (10 + 4 * NUM_JOINTS * config.hand_context) * (config.use_extrinsics and config.hint != "none")
-    return 2 * config.fusion.joint_pe + 2 + 13 * config.use_camera + 15 * config.use_extrinsics + hint
+    world = 4 * config.use_world
+    return 2 * config.fusion.joint_pe + 2 + 13 * config.use_camera + 15 * config.use_extrinsics + hint + world
 
 
 def present_joints(joints_2d: Tensor, confidence: Tensor) -> Tensor:
@@ -104,6 +115,8 @@ def keypoint_features(
     hint_threshold_px: float = 15.0,
     hand_context: bool = False,
     hint_fallback: bool = False,
+    use_world: bool = False,
+    joints_3d: Tensor | None = None,
 ) -> KeypointInputs:
     """Raw token features (B, V, J, F), the view mask (B, V) and the hint (:class:`KeypointInputs`).
 
@@ -117,6 +130,8 @@ def keypoint_features(
         joint_pe: include PE_joint; box_scale: the box side over the joints' extent.
         hint: ``none``, ``dlt`` or ``ransac``: the triangulation hint (needs ``cam_from_ref``);
         hint_threshold_px: its RANSAC inlier threshold; hint_fallback: DLT where RANSAC drops a joint.
+        use_world: add the world features; joints_3d: (B, V, J, 3) the detector's metric 3D hands in each
+            camera's axes (NaN for a view without one), or None (no view has one).
 
     The feature order is the table of the module docstring, top to bottom.
     """
@@ -124,6 +139,9 @@ def keypoint_features(
         raise InputError("extrinsic features need the intrinsics too")
     present = present_joints(joints_2d, confidence)  # (B, V, J)
     view_mask = present.any(-1)
+    world = has_world = None
+    if use_world:
+        world, has_world = _world_of(joints_3d, view_mask)
     pts = torch.where(
         present[..., None], joints_2d.double(), torch.zeros_like(joints_2d, dtype=torch.float64)
     )
@@ -165,11 +183,79 @@ def keypoint_features(
                 hint_fallback,
             )
             parts += more
-            return KeypointInputs(torch.cat(parts, -1).float(), view_mask, base.float(), rotation.float())
+            glob = None
+            if world is not None:
+                aligned = _aligned_world(world, has_world, c, rotation, base, hint != "none")
+                parts += _world_parts(aligned, has_world)
+                glob = _world_summary(aligned, has_world)
+            return KeypointInputs(torch.cat(parts, -1).float(), view_mask, base.float(), rotation.float(),
+                                  glob)
+    if world is not None:
+        centred = (world - world.mean(-2, keepdim=True)) * has_world.double()[..., None, None]
+        parts += _world_parts(centred, has_world)
     eye = torch.eye(3).expand(joints_2d.shape[0], 3, 3)
     return KeypointInputs(
         torch.cat(parts, -1).float(), view_mask, torch.zeros(joints_2d.shape[0], NUM_JOINTS, 3), eye
     )
+
+
+def _world_of(joints_3d: Tensor | None, view_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, V, J, 3) float64 world joints with 0 where absent, and (B, V) bool: the view has them."""
+    b, v = view_mask.shape
+    if joints_3d is None:
+        return torch.zeros(b, v, NUM_JOINTS, 3, dtype=torch.float64), torch.zeros(b, v, dtype=torch.bool)
+    if tuple(joints_3d.shape) != (b, v, NUM_JOINTS, 3):
+        raise InputError(f"joints_3d must be ({b}, {v}, {NUM_JOINTS}, 3), got {tuple(joints_3d.shape)}")
+    w = joints_3d.double()
+    has = torch.isfinite(w).all(-1).all(-1) & view_mask
+    return torch.where(has[..., None, None], w, torch.zeros_like(w)), has
+
+
+def _world_parts(world: Tensor, has: Tensor) -> list[Tensor]:
+    """The world token features (B, V, J, 4): the joint (zeros where absent) and the missing flag."""
+    flag = (~has).double()[..., None, None].expand(*world.shape[:-1], 1)
+    return [world * has.double()[..., None, None], flag]
+
+
+#: Bounds of the scale that aligns a detector's 3D hand to the hint (a wilder one is clamped).
+WORLD_SCALE_RANGE = (0.5, 2.0)
+
+
+def _aligned_world(world: Tensor, has: Tensor, cam_from_ref: Tensor, ref_from_hand: Tensor, hint: Tensor,
+                   use_hint: bool) -> Tensor:
+    """Each view's 3D hand (B, V, J, 3) in the hand frame, centred, and where the hint has at least three
+    joints turned and scaled onto the hint (a similarity fit over its triangulated joints; ``hint`` is
+    relative to the anchor with zeros where missing, so a joint counts when it is nonzero)."""
+    b, v, nj, _ = world.shape
+    rot = cam_from_ref[..., :3, :3]  # (B, V, 3, 3): a camera-frame row vector u is u @ rot in view 0's
+    w = (world @ rot).reshape(b, v * nj, 3) @ ref_from_hand  # rows in the hand frame
+    w = w.reshape(b, v, nj, 3)
+    w = w - w.mean(-2, keepdim=True)
+    ok = (hint.abs().sum(-1) > 0) if use_hint else torch.zeros(b, nj, dtype=torch.bool)
+    n = ok.sum(-1)  # (B,)
+    okf = ok.double()[:, None, :, None]  # (B, 1, J, 1)
+    tc = (hint * okf[:, 0]).sum(1) / n.clamp_min(1)[:, None]  # (B, 3)
+    t0 = (hint - tc[:, None]) * okf[:, 0]
+    wc = (w * okf).sum(-2) / n.clamp_min(1)[:, None, None]  # (B, V, 3)
+    w0 = (w - wc[..., None, :]) * okf
+    cov = t0[:, None].transpose(-1, -2) @ w0  # (B, V, 3, 3) = Σ_j t_j w_jᵀ
+    u, sv, vh = torch.linalg.svd(cov)
+    sign = torch.sign(torch.det(u @ vh))
+    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+    diag = torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], -1)
+    r = u @ torch.diag_embed(diag) @ vh  # t ≈ s · r · w
+    scale = (sv * diag).sum(-1) / (w0**2).sum((-1, -2)).clamp_min(1e-12)
+    scale = scale.clamp(*WORLD_SCALE_RANGE)
+    fitted = scale[..., None, None] * (w - wc[..., None, :]) @ r.transpose(-1, -2) + tc[:, None, None]
+    fit = (has & (n >= 3)[:, None])[..., None, None]
+    return torch.where(fit, fitted, w) * has.double()[..., None, None]
+
+
+def _world_summary(aligned: Tensor, has: Tensor) -> Tensor:
+    """(B, 3·J + 1): the mean aligned world hand of the views that have one, and whether any has."""
+    n = has.sum(-1)
+    mean = (aligned * has.double()[..., None, None]).sum(1) / n.clamp_min(1)[:, None, None]
+    return torch.cat([mean.reshape(mean.shape[0], -1), (n > 0).double()[:, None]], -1)
 
 
 @dataclass
@@ -178,12 +264,14 @@ class KeypointInputs:
     (B, J, 3) metres, the triangulation hint relative to its anchor in the hand frame (zero where a joint
     has no hint, everywhere without one), which a ``residual`` model corrects, and ``rotation``
     (B, 3, 3) ref_from_hand, which turns the network's output into view 0's frame (identity without a
-    hand frame)."""
+    hand frame); ``world`` (B, 3·J + 1) or None: the mean aligned world hand for the global branch
+    (``use_world`` with extrinsics, :func:`_world_summary`)."""
 
     features: Tensor
     view_mask: Tensor
     base: Tensor
     rotation: Tensor
+    world: Tensor | None = None
 
     def to(self, device: torch.device | str) -> KeypointInputs:
         return KeypointInputs(
@@ -191,6 +279,7 @@ class KeypointInputs:
             self.view_mask.to(device),
             self.base.to(device),
             self.rotation.to(device),
+            None if self.world is None else self.world.to(device),
         )
 
 
@@ -310,9 +399,10 @@ def inputs_for(
     intrinsics: Tensor | None,
     dist: Tensor | None,
     cam_from_ref: Tensor | None,
+    joints_3d: Tensor | None = None,
 ) -> KeypointInputs:
-    """:func:`keypoint_features` with the settings of ``config``; the camera arguments it does not use
-    are ignored."""
+    """:func:`keypoint_features` with the settings of ``config``; the camera arguments and the detector's
+    3D hands it does not use are ignored."""
     c = config
     return keypoint_features(
         joints_2d,
@@ -326,6 +416,8 @@ def inputs_for(
         c.hint_threshold_px,
         c.hand_context,
         c.hint_fallback,
+        c.use_world,
+        joints_3d if c.use_world else None,
     )
 
 
@@ -358,8 +450,9 @@ class KeypointFusionNet(nn.Module):
         self.global_branch = None
         if c.global_hidden:
             h = c.global_hidden
+            extra = (3 * NUM_JOINTS + 1) * c.use_world
             self.global_branch = nn.Sequential(
-                nn.Linear(3 * NUM_JOINTS, h),
+                nn.Linear(3 * NUM_JOINTS + extra, h),
                 nn.GELU(),
                 nn.Linear(h, h),
                 nn.GELU(),
@@ -402,10 +495,11 @@ class KeypointFusionNet(nn.Module):
         intrinsics: Tensor | None = None,
         dist: Tensor | None = None,
         cam_from_ref: Tensor | None = None,
+        joints_3d: Tensor | None = None,
     ) -> KeypointInputs:
         """:func:`inputs_for` this model's config, after checking the shapes."""
         self._check(joints_2d, confidence, intrinsics, dist, cam_from_ref)
-        return inputs_for(self.config, joints_2d, confidence, intrinsics, dist, cam_from_ref)
+        return inputs_for(self.config, joints_2d, confidence, intrinsics, dist, cam_from_ref, joints_3d)
 
     def fuse(self, inputs: KeypointInputs) -> KeypointFusionOutput:
         """Tokens → fusion → decoder on prepared :class:`KeypointInputs` (what :meth:`forward` does after
@@ -434,6 +528,12 @@ class KeypointFusionNet(nn.Module):
             joints = joints + inputs.base
         if self.global_branch is not None:  # the hint in decimetres in, metres out
             flat = inputs.base.reshape(b, 3 * nj).to(tokens.dtype) * 10.0
+            if c.use_world:
+                world = inputs.world
+                if world is None:
+                    world = torch.zeros(b, 3 * nj + 1, device=dev)
+                w = world.to(tokens.dtype)
+                flat = torch.cat([flat, w[:, :-1] * 10.0, w[:, -1:]], -1)
             joints = joints + self.global_branch(flat).reshape(b, nj, 3).float() * 0.1
         joints = joints @ inputs.rotation.transpose(-1, -2)  # view 0's frame
         joints = joints - joints[:, :1]
@@ -447,11 +547,12 @@ class KeypointFusionNet(nn.Module):
         intrinsics: Tensor | None = None,
         dist: Tensor | None = None,
         cam_from_ref: Tensor | None = None,
+        joints_3d: Tensor | None = None,
     ) -> KeypointFusionOutput:
         """Fuse per-view detections (shapes as :func:`keypoint_features`; intrinsics / dist are used
-        with ``use_camera``, cam_from_ref with ``use_extrinsics``, and ignored otherwise). A sample with
-        no detection at all gets NaN joints."""
-        return self.fuse(self.inputs(joints_2d, confidence, intrinsics, dist, cam_from_ref))
+        with ``use_camera``, cam_from_ref with ``use_extrinsics``, joints_3d with ``use_world``, and
+        ignored otherwise). A sample with no detection at all gets NaN joints."""
+        return self.fuse(self.inputs(joints_2d, confidence, intrinsics, dist, cam_from_ref, joints_3d))
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

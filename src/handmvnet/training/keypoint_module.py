@@ -130,8 +130,9 @@ def _inputs_batch(model_config: dict[str, Any], batch: dict[str, Tensor]) -> dic
         batch["intrinsics"],
         batch["dist"],
         batch["cam_from_ref"],
+        batch.get("joints_3d"),
     )
-    return {
+    out = {
         "features": inp.features,
         "view_mask": inp.view_mask,
         "base": inp.base,
@@ -139,6 +140,9 @@ def _inputs_batch(model_config: dict[str, Any], batch: dict[str, Tensor]) -> dic
         "joints_rel": batch["joints_rel"],
         "valid": batch["valid"],
     }
+    if inp.world is not None:
+        out["world"] = inp.world
+    return out
 
 
 class GeneratedStream(IterableDataset):
@@ -218,7 +222,8 @@ class KeypointFusionModule(pl.LightningModule):
         from ..network.keypoint_fusion import KeypointInputs
 
         return self.model.fuse(
-            KeypointInputs(batch["features"], batch["view_mask"], batch["base"], batch["rotation"])
+            KeypointInputs(batch["features"], batch["view_mask"], batch["base"], batch["rotation"],
+                           batch.get("world"))
         )
 
     def _step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
