@@ -202,11 +202,10 @@ def test_mediapipe_config_trains_on_a_cache(dataset, tmp_path, capsys):
     assert torch.isfinite(out.joints).all()
 
 
-def test_detector_3d_hands_travel_with_their_views(dataset, tmp_path):
-    root, _, pts = dataset
+def _world_cache(root, pts, tmp_path):
+    """The fixture's detections with a "detector" 3D hand: the true hand in each camera's frame, shifted
+    to an origin of its own, NaN where the view has no detection; written as a cache."""
     labels = read_labels(root)
-    n, v = pts.shape[:2]
-    # a "detector" whose 3D hand is the true hand in each camera's frame, shifted to its own origin
     cam = np.einsum("nvij,nkj->nvki", labels.cam_from_ref[..., :3, :3], labels.joints_ref)
     cam = cam + labels.cam_from_ref[:, :, None, :3, 3] + 0.3
     world = np.where(np.isfinite(pts).all(-1)[..., None], cam, np.nan)
@@ -216,6 +215,12 @@ def test_detector_3d_hands_travel_with_their_views(dataset, tmp_path):
     path = tmp_path / "cache.npz"
     assert main(["keypoints", "detect", "--data", str(root), "--detections", str(tmp_path / "d.npz"),
                  "--out", str(path)]) == 0
+    return path, world
+
+
+def test_detector_3d_hands_travel_with_their_views(dataset, tmp_path):
+    root, _, pts = dataset
+    path, world = _world_cache(root, pts, tmp_path)
     c = load_detection_cache(path)
     np.testing.assert_allclose(c.joints_3d, world, atol=1e-6)  # float32 storage; NaN in the same places
     b = cache_batch([c], np.random.default_rng(0), 30, 3)
@@ -237,3 +242,28 @@ def test_detector_3d_hands_travel_with_their_views(dataset, tmp_path):
     np.savez(tmp_path / "bad.npz", **{**good, "joints_3d": good["joints_3d"][..., :2]})
     with pytest.raises(InputError, match="'joints_3d' must be"):
         load_detection_cache(tmp_path / "bad.npz")
+
+
+def test_uncalibrated_mediapipe_config_trains_on_world_hands(dataset, tmp_path):
+    """configs/keypoint_fusion_wo_cam_mediapipe.yaml: a few steps on a cache with 3D hands, and the
+    checkpoint fuses detections without any calibration, using them."""
+    import handmvnet
+    from handmvnet.keypoints.fuse import fuse_keypoints, load_keypoint_fusion
+
+    root, _, pts = dataset
+    path, world = _world_cache(root, pts, tmp_path)
+    cfg = str(handmvnet.__path__[0]) + "/configs/keypoint_fusion_wo_cam_mediapipe.yaml"
+    small = ["trainer.max_time=null", "trainer.max_steps=4", "steps_per_epoch=2", "val_batches=1",
+             "val_batch_size=8", "val_views=[2]", "batch_size=8", "num_workers=0", "generator.pose_pool=32",
+             "generator.rig_pool=4", "logging.progress_bar=false", "logging.csv=false",
+             "model_overrides.width=16", "model_overrides.embed_hidden=16", f"generator.detections=[{path}]"]
+    assert main(["train", "--config", cfg, "--out", str(tmp_path / "runs"), "--set", *small]) == 0
+    run = next((tmp_path / "runs").iterdir())
+    model = load_keypoint_fusion(run / "checkpoints" / "last.pt")
+    assert model.config.use_world and not model.config.use_camera
+    c = load_detection_cache(path)
+    seen = c.found[:, 0]  # an uncalibrated model needs view 0
+    a = fuse_keypoints(model, c.joints_2d, c.confidence, joints_3d=world)
+    b = fuse_keypoints(model, c.joints_2d, c.confidence)  # without the 3D hands it still runs
+    assert torch.equal(a.covered, torch.from_numpy(seen)) and torch.isfinite(a.joints_rel[a.covered]).all()
+    assert (a.joints_rel[a.covered] - b.joints_rel[b.covered]).abs().max() > 1e-6

@@ -251,13 +251,14 @@ def _detections(args: argparse.Namespace, samples: _Samples, side: str) -> dict[
     import numpy as np
     from tqdm import tqdm
 
-    from ..detectors import build_detector, detect_views
+    from ..detectors import build_detector, detect_views, stack_joints_3d
     from ..errors import InputError
 
     if args.detections:
         from ..io import load_npz
 
-        d = load_npz(args.detections, ["keys", "joints_2d", "confidence"], ["side", "side_score"])
+        d = load_npz(args.detections, ["keys", "joints_2d", "confidence"],
+                     ["side", "side_score", "joints_3d"])
         keys = [str(k) for k in d["keys"]]
         if keys[:samples.n] != samples.keys:
             raise InputError("its samples are not those of this split (keys differ)", args.detections)
@@ -265,11 +266,13 @@ def _detections(args: argparse.Namespace, samples: _Samples, side: str) -> dict[
                "confidence": list(d["confidence"][:samples.n]), "side": None, "side_score": None}
         if "side" in d and "side_score" in d:
             out["side"], out["side_score"] = list(d["side"][:samples.n]), list(d["side_score"][:samples.n])
+        if "joints_3d" in d:
+            out["joints_3d"] = list(d["joints_3d"][:samples.n])
         return out
     from ..codec import InputConfig, InputSpec
 
     gt_boxes = InputSpec.of(InputConfig(), 256, 32).boxes  # the paper's box rule: 2 × the joints' extent
-    pts, conf, sides, scores, boxes = [], [], [], [], []
+    pts, conf, sides, scores, boxes, world = [], [], [], [], [], []
     with build_detector("mediapipe", model=args.detector_model, cache=args.cache_dir) as det:
         for i in tqdm(range(samples.n), desc="detecting", unit="sample", disable=not samples.progress):
             images = samples.images(i)
@@ -280,9 +283,13 @@ def _detections(args: argparse.Namespace, samples: _Samples, side: str) -> dict[
             conf.append(np.stack([f.confidence if f else np.zeros(21) for f in found]))
             sides.append([f.side if f else "" for f in found])
             scores.append([f.side_score if f else np.nan for f in found])
+            world.append(stack_joints_3d(found))
             boxes.append(b)
-    return {"keys": samples.keys, "joints_2d": pts, "confidence": conf, "side": sides, "side_score": scores,
-            "search_boxes": boxes}
+    out = {"keys": samples.keys, "joints_2d": pts, "confidence": conf, "side": sides, "side_score": scores,
+           "search_boxes": boxes}
+    if any(np.isfinite(w).any() for w in world):  # the detector's own 3D hands (keypoint fusion's use_world)
+        out["joints_3d"] = [w.astype(np.float32) for w in world]
+    return out
 
 
 def _triangulate_all(det: dict[str, Any], samples: _Samples, method: str, refine: bool, threshold: float
