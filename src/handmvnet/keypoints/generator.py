@@ -27,6 +27,8 @@ key                shape           meaning
 ``joints_rel``     (B, J, 3)       ``joints_ref − joints_ref[:, wrist]``
 ``valid``          (B,) bool       the sample has a detection (in view 0 with ``reference: detected``)
 ``found``          (B, V) bool     the detector found the hand in that view
+``joints_3d``      (B, V, J, 3)    the detector's own 3D hand in each camera's axes (cache samples
+                                   whose cache has them); NaN for generated samples
 =================  ==============  ===================================================================
 """
 
