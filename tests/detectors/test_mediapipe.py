@@ -161,3 +161,62 @@ def test_baseline_command_with_the_real_detector(renders, tmp_path, capsys):
     assert "MediaPipe-DLT" in text and "MediaPipe-RANSAC" in text and "/6 (" in text
     d = np.load(out / "detections.npz")
     assert d["joints_2d"].shape == (6, 4, 21, 2) and d["confidence"].shape == (6, 4, 21)
+    assert d["joints_3d"].shape == (6, 4, 21, 3)  # the detector's 3D hands, NaN where not found
+    assert np.array_equal(np.isfinite(d["joints_3d"]).all(-1), np.isfinite(d["joints_2d"]).all(-1))
+
+
+def _similarity_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """Rotation R and the PA error (m) of the best similarity taking points a onto b."""
+    a0, b0 = a - a.mean(0), b - b.mean(0)
+    u, s, vt = np.linalg.svd(b0.T @ a0)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    r = u @ d @ vt
+    scale = np.trace(np.diag(s) @ d) / (a0**2).sum()
+    return r, float(np.linalg.norm(scale * a0 @ r.T - b0, axis=-1).mean())
+
+
+@needs_real
+def test_world_landmarks_are_a_metric_hand_in_the_cameras_axes(renders):
+    from handmvnet.data.registry import build_dataset
+    from handmvnet.detectors import build_detector, select_hand
+
+    ds = build_dataset("native", renders["right"], "test")
+    angles, errors, sizes = [], [], []
+    with build_detector("mediapipe") as det:
+        for i in range(len(ds)):
+            s = ds.get_raw(i)
+            for v, img in enumerate(s["images"]):
+                d = select_hand(det.detect(img), "right", strict=True)
+                if d is None:
+                    continue
+                assert d.joints_3d is not None and d.joints_3d.shape == (21, 3)
+                c = np.asarray(s["cam_from_ref"][v])
+                true = np.asarray(s["joints_ref"]) @ c[:3, :3].T + c[:3, 3]
+                r, err = _similarity_fit(d.joints_3d, true)
+                angles.append(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+                errors.append(err)
+                sizes.append(np.linalg.norm(d.joints_3d[9] - d.joints_3d[0]))
+    assert len(angles) >= 4
+    # measured on 1,066 views of renders (docs/keypoint_fusion.md): rotation off the camera's axes by ~28
+    # degrees and a PA error of ~21 mm (medians), wrist to middle knuckle ~9 cm. Random axes would give a
+    # median angle of ~126 degrees, y-up axes ~180, other units other sizes; these few views (about 5)
+    # scatter widely, hence the loose bounds
+    assert np.median(angles) < 90, angles
+    assert np.median(errors) < 0.04, errors
+    assert 0.05 < np.median(sizes) < 0.15, sizes
+
+
+@needs_real
+def test_detect_in_parallel_workers_gives_the_same_detections(renders, tmp_path):
+    one, two = tmp_path / "one.npz", tmp_path / "two.npz"
+    root = str(renders["right"])
+    assert main(["keypoints", "detect", "--data", root, "--out", str(one)]) == 0
+    assert main(["keypoints", "detect", "--data", root, "--out", str(two), "--workers", "2"]) == 0
+    a, b = np.load(one), np.load(two)
+    assert list(a["keys"]) == list(b["keys"]) and len(a["keys"]) == 6
+    assert np.array_equal(np.isfinite(a["joints_2d"]), np.isfinite(b["joints_2d"]))
+    # the same detector on the same images: equal up to the kernels' float noise
+    np.testing.assert_allclose(a["joints_2d"], b["joints_2d"], atol=1e-3, equal_nan=True)
+    np.testing.assert_allclose(a["joints_3d"], b["joints_3d"], atol=1e-4, equal_nan=True)
+    np.testing.assert_allclose(a["joints_ref"], b["joints_ref"], atol=1e-9)
+    assert main(["keypoints", "detect", "--data", root, "--out", str(two), "--workers", "0"]) == 2

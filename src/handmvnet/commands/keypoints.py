@@ -52,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="attach the labels to these detections of the split (e.g. 'baseline' output) instead of "
         "running the detector",
     )
+    d.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="detector processes, each on a part of the samples (1; about N times faster on N "
+                   "cores, same result)")
     f = sub.add_parser("fit-errors", help="fit the detector error model to detections of rendered samples")
     _data(f)
     _detector(f)
@@ -124,9 +127,17 @@ def run(args: argparse.Namespace) -> int:
         from ..keypoints.cache import save_detection_cache
         from ..keypoints.data import detect_split, load_detections, read_labels
 
+        if args.workers < 1:
+            raise InputError(f"--workers must be >= 1, got {args.workers}")
         if args.detections:
             labels = read_labels(args.data, args.format, args.split, limit=args.limit)
             d = load_detections(args.detections, labels)
+        elif args.workers > 1:
+            from ..keypoints.data import detect_split_parallel
+
+            _build_detector(args).close()  # a missing extra or model: one line here, not in a worker
+            labels, d = detect_split_parallel(args.detector, args.detector_model, args.data, args.format,
+                                              args.split, limit=args.limit, workers=args.workers)
         else:
             with _build_detector(args) as det:
                 labels, d = detect_split(det, args.data, args.format, args.split, limit=args.limit)

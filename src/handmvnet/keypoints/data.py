@@ -90,13 +90,16 @@ def iter_samples(
     split: str = "test",
     views: list[int] | None = None,
     limit: int | None = None,
+    shard: tuple[int, int] = (0, 1),
 ):
-    """Raw samples (:mod:`handmvnet.data.schema`) of a split, the first ``limit`` ones."""
+    """Raw samples (:mod:`handmvnet.data.schema`) of a split, the first ``limit`` ones; with ``shard``
+    (k, n) only the k-th of n contiguous, nearly equal parts of them."""
     ds = _dataset(data, format, split, views)
     n = len(ds) if limit is None else min(limit, len(ds))
     if n == 0:
         raise InputError(f"split '{split}' has no samples", data)
-    for i in range(n):
+    k, parts = shard
+    for i in range(k * n // parts, (k + 1) * n // parts):
         yield ds.get_raw(i)
 
 
@@ -142,9 +145,11 @@ def detect_split(
     limit: int | None = None,
     side: str | None = "right",
     progress: bool = True,
+    shard: tuple[int, int] = (0, 1),
 ) -> tuple[Labels, Detections]:
     """Run ``detector`` (a ``handmvnet.detectors.HandDetector``) on every view of a split, the whole image
-    each time; returns the labels and the detections (the hand of ``side`` where several are found)."""
+    each time; returns the labels and the detections (the hand of ``side`` where several are found).
+    ``shard``: only that part of the samples (:func:`iter_samples`)."""
     from tqdm import tqdm
 
     from ..detectors import detect_views
@@ -152,7 +157,8 @@ def detect_split(
     samples, pts, conf, sides, world = [], [], [], [], []
     n = None if limit is None else limit
     for s in tqdm(
-        iter_samples(data, format, split, views, n), desc="detecting", unit="sample", disable=not progress
+        iter_samples(data, format, split, views, n, shard), desc="detecting", unit="sample",
+        disable=not progress,
     ):
         found = detect_views(detector, s["images"], None, side=side)
         pts.append(np.stack([f.joints_2d if f else np.full((NUM_JOINTS, 2), np.nan) for f in found]))
@@ -171,6 +177,64 @@ def detect_split(
         np.array(sides, dtype=str),
         getattr(detector, "name", type(detector).__name__),
         np.stack(world) if np.isfinite(np.stack(world)).any() else None,
+    )
+    return labels, det
+
+
+def _detect_shard(job: tuple) -> tuple[Labels, Detections]:
+    """One worker of :func:`detect_split_parallel`: its own detector on its shard."""
+    from ..detectors import build_detector
+
+    name, model, data, format, split, views, limit, side, shard = job
+    with build_detector(name, model=model) as det:
+        return detect_split(det, data, format, split, views, limit, side, progress=False, shard=shard)
+
+
+def detect_split_parallel(
+    name: str,
+    model: str | Path | None,
+    data: str | Path,
+    format: str = "native",
+    split: str = "test",
+    views: list[int] | None = None,
+    limit: int | None = None,
+    side: str | None = "right",
+    workers: int = 2,
+) -> tuple[Labels, Detections]:
+    """:func:`detect_split` with the detector ``name`` (``handmvnet.detectors.build_detector``) in
+    ``workers`` processes, each on a contiguous part of the samples; the parts are joined in order, so the
+    result is the one of a single process."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    n = len(_dataset(data, format, split, views))
+    n = n if limit is None else min(n, limit)
+    if n == 0:
+        raise InputError(f"split '{split}' has no samples", data)
+    workers = max(1, min(workers, n))
+    jobs = [(name, model, data, format, split, views, limit, side, (k, workers)) for k in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        parts = list(pool.map(_detect_shard, jobs))
+    labels = Labels(
+        [k for lab, _ in parts for k in lab.keys],
+        *(np.concatenate([getattr(lab, f) for lab, _ in parts])
+          for f in ("joints_ref", "intrinsics", "dist", "cam_from_ref", "image_size")),
+        vertices_ref=None if any(lab.vertices_ref is None for lab, _ in parts)
+        else np.concatenate([lab.vertices_ref for lab, _ in parts]),
+    )
+    dets = [d for _, d in parts]
+    worlds = [d.joints_3d for d in dets]
+    world = None
+    if any(w is not None for w in worlds):
+        world = np.concatenate([np.full((*d.joints_2d.shape[:3], 3), np.nan) if w is None else w
+                                for d, w in zip(dets, worlds)])
+    det = Detections(
+        labels.keys,
+        np.concatenate([d.joints_2d for d in dets]),
+        np.concatenate([d.confidence for d in dets]),
+        np.concatenate([d.side for d in dets]),
+        dets[0].detector,
+        world,
     )
     return labels, det
 
