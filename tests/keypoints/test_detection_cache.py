@@ -191,6 +191,7 @@ def test_mediapipe_config_trains_on_a_cache(dataset, tmp_path, capsys):
     run = next((tmp_path / "runs").iterdir())
     model = load_keypoint_fusion(run / "checkpoints" / "last.pt")
     assert model.config.global_hidden == 16 and model.config.hand_context and model.config.hint_fallback
+    assert model.config.use_world
     c = load_detection_cache(path)
     out = model(
         torch.from_numpy(c.joints_2d[:3]).float(),

@@ -2,22 +2,29 @@
 # generated batches, on a 2-core CPU in 15 minutes. First write the detection caches (renders of random
 # rigs that no evaluation uses; MediaPipe on every view; see handmvnet/keypoints/cache.py):
 #   handmvnet synth --out data/keypoints/random8 --rig random --views 8 --image-size 640x480 --samples 800 \
-#       --seed 1600 --split-fractions 0,0,1 --no-masks --no-vertices
-#   handmvnet keypoints detect --data data/keypoints/random8 --out data/keypoints/random8/detections.npz
+#       --seed 1600 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2
+#   handmvnet keypoints detect --data data/keypoints/random8 --out data/keypoints/random8/detections.npz \
+#       --workers 2
+#   handmvnet synth --out data/keypoints/random8b --rig random --views 8 --image-size 640x480 \
+#       --samples 2400 --seed 1610 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2
+#   handmvnet keypoints detect --data data/keypoints/random8b --out data/keypoints/random8b/detections.npz \
+#       --workers 2
 #   handmvnet synth --out data/keypoints/random4 --rig random --views 4 --image-size 640x480 --samples 300 \
 #       --seed 1500 --split-fractions 0,0,1 --no-masks
 #   handmvnet keypoints detect --data data/keypoints/random4 --out data/keypoints/random4/detections.npz
 #   handmvnet train --config configs/keypoint_fusion_mediapipe.yaml
-# (rendering ~35 min, detecting ~6 min on the shared 2-core CPU). 90 % of every batch are cache samples
+# (on the shared 2-core CPU: rendering ~15 min with --workers 2, detecting ~12 min with --workers 2,
+# about twice that with one detector process). 90 % of every batch are cache samples
 # (a random subset of a rendered sample's views in random order), 10 % generated ones
 # (configs/keypoint_fusion.yaml's generator). The model adds to the preset the whole hint in every token
 # and the global branch (an MLP correction of the whole hinted hand): what MediaPipe gets wrong on a hand
-# is largely the same in every view, so it is a function of the hand it returns, not of one view.
+# is largely the same in every view, so it is a function of the hand it returns, not of one view. It
+# also takes MediaPipe's own 3D hand of each view (world landmarks, use_world), fitted onto the hint.
 # Measured: docs/keypoint_fusion.md ("Measured").
 task: keypoint_fusion
 name: keypoint_fusion_mediapipe
 model: keypoint_fusion
-model_overrides: {hand_context: true, global_hidden: 256}
+model_overrides: {hand_context: true, global_hidden: 256, use_world: true}
 generator:
   error_model: mediapipe_errors
   min_views: 2
@@ -26,7 +33,8 @@ generator:
   zoom: [0.5, 1.0]
   reference: first
   extra_joint_dropout: 0.02
-  detections: [data/keypoints/random8/detections.npz, data/keypoints/random4/detections.npz]
+  detections: [data/keypoints/random8/detections.npz, data/keypoints/random8b/detections.npz,
+               data/keypoints/random4/detections.npz]
   detections_fraction: 0.9
 batch_size: 64
 steps_per_epoch: 400
