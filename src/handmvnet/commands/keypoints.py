@@ -53,8 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "running the detector",
     )
     d.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="detector processes, each on a part of the samples (1; about N times faster on N "
-                   "cores, same result)")
+                   help="detector processes, each on a part of the samples (1); the same result, "
+                   "faster on several cores (1.4x with 2 on a 2-core CPU)")
     f = sub.add_parser("fit-errors", help="fit the detector error model to detections of rendered samples")
     _data(f)
     _detector(f)

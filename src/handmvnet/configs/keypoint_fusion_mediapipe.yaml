@@ -13,8 +13,8 @@
 #       --seed 1500 --split-fractions 0,0,1 --no-masks
 #   handmvnet keypoints detect --data data/keypoints/random4 --out data/keypoints/random4/detections.npz
 #   handmvnet train --config configs/keypoint_fusion_mediapipe.yaml
-# (on the shared 2-core CPU: rendering ~15 min with --workers 2, detecting ~12 min with --workers 2,
-# about twice that with one detector process). 90 % of every batch are cache samples
+# (on the shared 2-core CPU: rendering ~13 min with --workers 2, detecting ~8 min with --workers 2,
+# ~11 min with one detector process). 90 % of every batch are cache samples
 # (a random subset of a rendered sample's views in random order), 10 % generated ones
 # (configs/keypoint_fusion.yaml's generator). The model adds to the preset the whole hint in every token
 # and the global branch (an MLP correction of the whole hinted hand): what MediaPipe gets wrong on a hand
