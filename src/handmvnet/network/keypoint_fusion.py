@@ -167,32 +167,17 @@ def keypoint_features(
         parts += [ray * keep, pe_crop[..., None, :].expand(*pts.shape[:-1], 10)]
         if cam_from_ref is not None:
             c = cam_from_ref.double()
-            more, base, rotation = _extrinsic_features(
-                pts,
-                confidence,
-                present,
-                keep,
-                K,
-                d,
-                c,
-                norm,
-                ray,
-                hint,
-                hint_threshold_px,
-                hand_context,
-                hint_fallback,
-            )
+            more, base, rotation = _extrinsic_features(pts, confidence, present, keep, K, d, c, norm, ray,
+                                                       hint, hint_threshold_px, hand_context, hint_fallback)
             parts += more
             glob = None
             if world is not None:
-                aligned = _aligned_world(world, has_world, c, rotation, base, hint != "none")
-                parts += _world_parts(aligned, has_world)
-                glob = _world_summary(aligned, has_world)
+                more, glob = _world_tokens(world, has_world, (c, rotation, base, hint != "none"))
+                parts += more
             return KeypointInputs(torch.cat(parts, -1).float(), view_mask, base.float(), rotation.float(),
                                   glob)
     if world is not None:
-        centred = (world - world.mean(-2, keepdim=True)) * has_world.double()[..., None, None]
-        parts += _world_parts(centred, has_world)
+        parts += _world_tokens(world, has_world)[0]
     eye = torch.eye(3).expand(joints_2d.shape[0], 3, 3)
     return KeypointInputs(
         torch.cat(parts, -1).float(), view_mask, torch.zeros(joints_2d.shape[0], NUM_JOINTS, 3), eye
@@ -209,6 +194,18 @@ def _world_of(joints_3d: Tensor | None, view_mask: Tensor) -> tuple[Tensor, Tens
     w = joints_3d.double()
     has = torch.isfinite(w).all(-1).all(-1) & view_mask
     return torch.where(has[..., None, None], w, torch.zeros_like(w)), has
+
+
+def _world_tokens(world: Tensor, has: Tensor, frame: tuple | None = None
+                  ) -> tuple[list[Tensor], Tensor | None]:
+    """The world token features and the global summary (None without extrinsics). ``frame``:
+    (cam_from_ref, ref_from_hand, hint, use_hint) with extrinsics (fitted onto the hint in the hand frame,
+    :func:`_aligned_world`), None without (centred in each camera's axes)."""
+    if frame is None:
+        centred = (world - world.mean(-2, keepdim=True)) * has.double()[..., None, None]
+        return _world_parts(centred, has), None
+    aligned = _aligned_world(world, has, *frame)
+    return _world_parts(aligned, has), _world_summary(aligned, has)
 
 
 def _world_parts(world: Tensor, has: Tensor) -> list[Tensor]:
