@@ -181,6 +181,29 @@ def test_fuse_places_the_hand_at_the_triangulated_wrist():
     assert torch.allclose(f.joints[:4], b["joints_ref"][:4], atol=1e-3)
 
 
+def test_root_from_joints_is_not_led_by_one_joint():
+    """The hand placed on all its triangulated joints: a wrist 3 cm off, or one joint 10 cm off, moves
+    it by a few millimetres; triangulated joints with noise of 2 mm leave it within 2 mm."""
+    from handmvnet.predictor import root_from_joints
+
+    gen = KeypointBatchGenerator(GeneratorConfig(error_model=None, pose_pool=16, rig_pool=4), seed=1,
+                                 error_model=PERFECT)
+    b = gen.batch(8, 2)
+    gt = b["joints_ref"].double()  # (B, J, 3) absolute, view 0's frame
+    rel = gt - gt[:, :1]
+    g = torch.Generator().manual_seed(0)
+    tri = gt + 0.002 * torch.randn(gt.shape, generator=g, dtype=torch.float64)
+    assert (root_from_joints(rel, tri) - gt[:, 0]).norm(dim=-1).max() < 0.002
+    tri[:4, 0] += torch.tensor([0.03, 0.0, 0.0], dtype=torch.float64)  # wrist 3 cm off
+    tri[4:, 8] += torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64)  # a fingertip 10 cm off
+    tri[2, 5:9] = float("nan")  # joints without a point
+    err = (root_from_joints(rel, tri) - gt[:, 0]).norm(dim=-1)
+    assert err.max() < 0.003, err
+    tri[7] = float("nan")
+    assert torch.isnan(root_from_joints(rel, tri)[7]).all()
+    assert torch.isfinite(root_from_joints(rel, tri)[:7]).all()
+
+
 def test_fuse_input_errors():
     from handmvnet.errors import InputError
     from handmvnet.keypoints.fuse import fuse_keypoints

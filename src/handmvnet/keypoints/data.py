@@ -145,49 +145,59 @@ def detect_split(
     limit: int | None = None,
     side: str | None = "right",
     progress: bool = True,
-    shard: tuple[int, int] = (0, 1),
 ) -> tuple[Labels, Detections]:
     """Run ``detector`` (a ``handmvnet.detectors.HandDetector``) on every view of a split, the whole image
-    each time; returns the labels and the detections (the hand of ``side`` where several are found).
-    ``shard``: only that part of the samples (:func:`iter_samples`)."""
+    each time; returns the labels and the detections (the hand of ``side`` where several are found)."""
+    rows = _detect_rows(detector, (data, format, split, views, limit), side, progress)
+    if not rows:
+        raise InputError(f"split '{split}' has no samples", data)
+    return _assemble(rows, getattr(detector, "name", type(detector).__name__))
+
+
+def _detect_rows(detector: Any, where: tuple, side: str | None, progress: bool = False,
+                 shard: tuple[int, int] = (0, 1)) -> list[tuple[dict, tuple]]:
+    """Per sample of ``where`` = (data, format, split, views, limit), only its ``shard``
+    (:func:`iter_samples`): the sample without its pixels and its row of detections
+    (2D joints, confidences, sides, world joints; NaN, 0 and "" where a view has no hand)."""
     from tqdm import tqdm
 
     from ..detectors import detect_views
 
-    samples, pts, conf, sides, world = [], [], [], [], []
-    n = None if limit is None else limit
-    for s in tqdm(
-        iter_samples(data, format, split, views, n, shard), desc="detecting", unit="sample",
-        disable=not progress,
-    ):
+    rows = []
+    data, format, split, views, limit = where
+    for s in tqdm(iter_samples(data, format, split, views, limit, shard), desc="detecting", unit="sample",
+                  disable=not progress):
         found = detect_views(detector, s["images"], None, side=side)
-        pts.append(np.stack([f.joints_2d if f else np.full((NUM_JOINTS, 2), np.nan) for f in found]))
-        conf.append(np.stack([f.confidence if f else np.zeros(NUM_JOINTS) for f in found]))
-        sides.append([f.side if f else "" for f in found])
-        world.append(np.stack([f.joints_3d if f is not None and f.joints_3d is not None
-                               else np.full((NUM_JOINTS, 3), np.nan) for f in found]))
+        row = (
+            np.stack([f.joints_2d if f else np.full((NUM_JOINTS, 2), np.nan) for f in found]),
+            np.stack([f.confidence if f else np.zeros(NUM_JOINTS) for f in found]),
+            [f.side if f else "" for f in found],
+            np.stack([f.joints_3d if f is not None and f.joints_3d is not None
+                      else np.full((NUM_JOINTS, 3), np.nan) for f in found]),
+        )
         s = dict(s)
         s["images"] = [np.empty((im.shape[0], im.shape[1], 0), np.uint8) for im in s["images"]]
-        samples.append(s)
-    labels = labels_of(samples)
-    det = Detections(
-        labels.keys,
-        np.stack(pts),
-        np.stack(conf),
-        np.array(sides, dtype=str),
-        getattr(detector, "name", type(detector).__name__),
-        np.stack(world) if np.isfinite(np.stack(world)).any() else None,
-    )
+        rows.append((s, row))
+    return rows
+
+
+def _assemble(rows: list[tuple[dict, tuple]], detector: str) -> tuple[Labels, Detections]:
+    """The labels and detections of :func:`_detect_rows`' rows, in their order."""
+    labels = labels_of([s for s, _ in rows])
+    pts, conf, sides, world = (list(x) for x in zip(*(r for _, r in rows)))
+    world = np.stack(world)
+    det = Detections(labels.keys, np.stack(pts), np.stack(conf), np.array(sides, dtype=str), detector,
+                     world if np.isfinite(world).any() else None)
     return labels, det
 
 
-def _detect_shard(job: tuple) -> tuple[Labels, Detections]:
+def _detect_shard(job: tuple) -> tuple[list[tuple[dict, tuple]], str]:
     """One worker of :func:`detect_split_parallel`: its own detector on its shard."""
     from ..detectors import build_detector
 
-    name, model, data, format, split, views, limit, side, shard = job
+    name, model, where, side, shard = job
     with build_detector(name, model=model) as det:
-        return detect_split(det, data, format, split, views, limit, side, progress=False, shard=shard)
+        return _detect_rows(det, where, side, shard=shard), getattr(det, "name", type(det).__name__)
 
 
 def detect_split_parallel(
@@ -212,31 +222,11 @@ def detect_split_parallel(
     if n == 0:
         raise InputError(f"split '{split}' has no samples", data)
     workers = max(1, min(workers, n))
-    jobs = [(name, model, data, format, split, views, limit, side, (k, workers)) for k in range(workers)]
+    where = (data, format, split, views, limit)
+    jobs = [(name, model, where, side, (k, workers)) for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         parts = list(pool.map(_detect_shard, jobs))
-    labels = Labels(
-        [k for lab, _ in parts for k in lab.keys],
-        *(np.concatenate([getattr(lab, f) for lab, _ in parts])
-          for f in ("joints_ref", "intrinsics", "dist", "cam_from_ref", "image_size")),
-        vertices_ref=None if any(lab.vertices_ref is None for lab, _ in parts)
-        else np.concatenate([lab.vertices_ref for lab, _ in parts]),
-    )
-    dets = [d for _, d in parts]
-    worlds = [d.joints_3d for d in dets]
-    world = None
-    if any(w is not None for w in worlds):
-        world = np.concatenate([np.full((*d.joints_2d.shape[:3], 3), np.nan) if w is None else w
-                                for d, w in zip(dets, worlds)])
-    det = Detections(
-        labels.keys,
-        np.concatenate([d.joints_2d for d in dets]),
-        np.concatenate([d.confidence for d in dets]),
-        np.concatenate([d.side for d in dets]),
-        dets[0].detector,
-        world,
-    )
-    return labels, det
+    return _assemble([r for rows, _ in parts for r in rows], parts[0][1])
 
 
 def save_detections(path: str | Path, det: Detections) -> Path:

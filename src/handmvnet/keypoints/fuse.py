@@ -25,8 +25,11 @@ class FusedHands:
     joints_rel (B, J, 3) m, root-relative, view 0's camera frame; covered (B,) bool: the network could
     predict (some view has a detection; with a model without extrinsics, view 0 must have one);
     view_mask (B, V) bool: views with a detection; root (B, 3) and joints (B, J, 3) absolute, in the
-    frame of ``cam_from_world`` (the wrist triangulated from the views that detected it, with distortion:
-    :func:`handmvnet.predictor.place_in_world`; NaN where fewer than two did), or None without cameras;
+    frame of ``cam_from_world``: the root that puts the whole hand onto the joints triangulated from
+    the views (RANSAC, the model's hint method; :func:`handmvnet.predictor.root_from_joints`), where
+    none is triangulated the wrist triangulated from the views that detected it
+    (:func:`handmvnet.predictor.place_in_world`); NaN where fewer than two views saw a joint, or None
+    without cameras;
     vertices (B, N, 3) the hand model fitted to ``joints`` (else ``joints_rel``) or None.
     """
 
@@ -101,7 +104,8 @@ def fuse_keypoints(
         :class:`FusedHands` (batch dimension B = 1 when the inputs had none).
     """
     from ..geometry.projection import invert_rigid
-    from ..predictor import mesh_of, place_in_world
+    from ..network.keypoint_fusion import hint_points
+    from ..predictor import mesh_of, place_in_world, root_from_joints
 
     pts = (
         torch.as_tensor(np.asarray(joints_2d, np.float64))
@@ -167,6 +171,18 @@ def fuse_keypoints(
         result.root, result.joints, _ = place_in_world(
             joints_rel, wrist, present[..., 0], K, d, cfw, ref=0, dlt=False
         )
+        # the root that puts the whole hand onto its triangulated joints (wrist triangulation: fallback)
+        method = c.hint if getattr(c, "hint", "none") != "none" else "ransac"
+        tri = hint_points(wrist, conf, present, K, d, cam_from_ref, method, c.hint_threshold_px, True)
+        root_ref = root_from_joints(joints_rel, tri)
+        ok = torch.isfinite(root_ref).all(-1)
+        if bool(ok.any()):
+            root, joints, _ = place_in_world(
+                joints_rel, wrist, present[..., 0], K, d, cfw, ref=0, root_ref=torch.nan_to_num(root_ref),
+                dlt=False,
+            )
+            result.root = torch.where(ok[:, None], root, result.root)
+            result.joints = torch.where(ok[:, None, None], joints, result.joints)
     if hand_model is not None:
         result.vertices = mesh_of(hand_model, result.joints if result.joints is not None else joints_rel)
     return result

@@ -284,7 +284,7 @@ class KeypointInputs:
 HAND_EXTENT_M = 0.12
 
 
-def _hint_points(
+def hint_points(
     pts: Tensor,
     confidence: Tensor,
     present: Tensor,
@@ -341,7 +341,7 @@ def _extrinsic_features(
     lo = torch.where(present[..., None], pts, torch.full_like(pts, float("inf"))).amin(-2)
     hi = torch.where(present[..., None], pts, torch.full_like(pts, float("-inf"))).amax(-2)
     extent = torch.nan_to_num((hi - lo).amax(-1), nan=1.0, posinf=1.0, neginf=1.0).clamp_min(1.0)  # (B, V)
-    x = _hint_points(pts, confidence, present, K, dist, cam_from_ref, method, threshold_px, fallback)
+    x = hint_points(pts, confidence, present, K, dist, cam_from_ref, method, threshold_px, fallback)
     ok = torch.isfinite(x).all(-1)  # (B, J)
     x = torch.where(ok[..., None], x, torch.zeros_like(x))
     # anchor a: the mean triangulated joint, or else a point on the first seen view's mean ray at the

@@ -99,6 +99,25 @@ def mesh_of(hand_model: nn.Module, joints: Tensor, chunk: int = 256) -> Tensor:
     return v
 
 
+def root_from_joints(joints_rel: Tensor, points: Tensor, trim: float = 3.0, floor_m: float = 0.02) -> Tensor:
+    """The root (B, 3) that puts the root-relative hand ``joints_rel`` (B, J, 3) best onto triangulated
+    joints ``points`` (B, J, 3; NaN where a joint has none), both in one frame: the mean over the
+    joints of ``points - joints_rel``, leaving out joints whose offset is more than ``trim`` times the
+    median deviation (and more than ``floor_m``) from the median offset. One misplaced joint, the wrist
+    above all, then moves the hand by a 21st of its error instead of all of it. NaN where no joint has
+    a point."""
+    off = points.double() - joints_rel.double()  # (B, J, 3)
+    ok = torch.isfinite(off).all(-1)
+    off0 = torch.where(ok[..., None], off, torch.full_like(off, float("nan")))
+    med = off0.nanmedian(1, keepdim=True).values  # (B, 1, 3)
+    dev = (off0 - med).norm(dim=-1)  # (B, J)
+    thr = (trim * dev.nanmedian(1, keepdim=True).values).clamp_min(floor_m)
+    keep = ok & (dev <= thr)
+    n = keep.sum(1, keepdim=True)
+    root = torch.where(keep[..., None], off, torch.zeros_like(off)).sum(1) / n.clamp_min(1)
+    return torch.where(n > 0, root, torch.full_like(root, float("nan")))
+
+
 def place_in_world(joints_rel: Tensor, joints_2d: Tensor, view_mask: Tensor, K: Tensor, dist: Tensor | None,
                    cam_from_world: Tensor, ref: int = 0, root_ref: Tensor | None = None, dlt: bool = True
                    ) -> tuple[Tensor, Tensor, Tensor | None]:
