@@ -133,11 +133,9 @@ def run(args: argparse.Namespace) -> int:
             labels = read_labels(args.data, args.format, args.split, limit=args.limit)
             d = load_detections(args.detections, labels)
         elif args.workers > 1:
-            from ..keypoints.data import detect_split_parallel
-
             _build_detector(args).close()  # a missing extra or model: one line here, not in a worker
-            labels, d = detect_split_parallel(args.detector, args.detector_model, args.data, args.format,
-                                              args.split, limit=args.limit, workers=args.workers)
+            labels, d = detect_split(args.detector, args.data, args.format, args.split, limit=args.limit,
+                                     workers=args.workers, model=args.detector_model)
         else:
             with _build_detector(args) as det:
                 labels, d = detect_split(det, args.data, args.format, args.split, limit=args.limit)

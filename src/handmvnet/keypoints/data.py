@@ -145,13 +145,24 @@ def detect_split(
     limit: int | None = None,
     side: str | None = "right",
     progress: bool = True,
+    workers: int = 1,
+    model: str | Path | None = None,
 ) -> tuple[Labels, Detections]:
     """Run ``detector`` (a ``handmvnet.detectors.HandDetector``) on every view of a split, the whole image
-    each time; returns the labels and the detections (the hand of ``side`` where several are found)."""
-    rows = _detect_rows(detector, (data, format, split, views, limit), side, progress)
+    each time; returns the labels and the detections (the hand of ``side`` where several are found).
+
+    ``workers`` > 1: ``detector`` is a detector's name (``handmvnet.detectors.build_detector``, ``model``
+    its model file) built in that many processes, each on a contiguous part of the samples; the parts
+    are joined in order, so the result is the one of a single process."""
+    where = (data, format, split, views, limit)
+    if workers > 1:
+        rows, name = _detect_parallel(detector, model, where, side, workers)
+    else:
+        rows = _detect_rows(detector, where, side, progress)
+        name = getattr(detector, "name", type(detector).__name__)
     if not rows:
         raise InputError(f"split '{split}' has no samples", data)
-    return _assemble(rows, getattr(detector, "name", type(detector).__name__))
+    return _assemble(rows, name)
 
 
 def _detect_rows(detector: Any, where: tuple, side: str | None, progress: bool = False,
@@ -192,7 +203,7 @@ def _assemble(rows: list[tuple[dict, tuple]], detector: str) -> tuple[Labels, De
 
 
 def _detect_shard(job: tuple) -> tuple[list[tuple[dict, tuple]], str]:
-    """One worker of :func:`detect_split_parallel`: its own detector on its shard."""
+    """One worker of :func:`_detect_parallel`: its own detector on its shard."""
     from ..detectors import build_detector
 
     name, model, where, side, shard = job
@@ -200,33 +211,23 @@ def _detect_shard(job: tuple) -> tuple[list[tuple[dict, tuple]], str]:
         return _detect_rows(det, where, side, shard=shard), getattr(det, "name", type(det).__name__)
 
 
-def detect_split_parallel(
-    name: str,
-    model: str | Path | None,
-    data: str | Path,
-    format: str = "native",
-    split: str = "test",
-    views: list[int] | None = None,
-    limit: int | None = None,
-    side: str | None = "right",
-    workers: int = 2,
-) -> tuple[Labels, Detections]:
-    """:func:`detect_split` with the detector ``name`` (``handmvnet.detectors.build_detector``) in
-    ``workers`` processes, each on a contiguous part of the samples; the parts are joined in order, so the
-    result is the one of a single process."""
+def _detect_parallel(name: str, model: str | Path | None, where: tuple, side: str | None, workers: int
+                     ) -> tuple[list[tuple[dict, tuple]], str]:
+    """:func:`_detect_rows` of ``where`` in ``workers`` processes (spawned), each with its own detector
+    ``name`` on a contiguous shard; the rows in order and the detector's name."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    data, format, split, views, limit = where
     n = len(_dataset(data, format, split, views))
     n = n if limit is None else min(n, limit)
     if n == 0:
-        raise InputError(f"split '{split}' has no samples", data)
+        return [], name
     workers = max(1, min(workers, n))
-    where = (data, format, split, views, limit)
     jobs = [(name, model, where, side, (k, workers)) for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         parts = list(pool.map(_detect_shard, jobs))
-    return _assemble([r for rows, _ in parts for r in rows], parts[0][1])
+    return [r for rows, _ in parts for r in rows], parts[0][1]
 
 
 def save_detections(path: str | Path, det: Detections) -> Path:
