@@ -20,7 +20,7 @@ name           shape                        meaning
 model's ``num_views``. There is no ``view_mask`` input (a data-dependent check the exported graph
 cannot hold): a missing view is left out of the input, which a dynamic-views graph accepts and which
 gives the network's masked result (positional encodings number the present views as the mask does;
-tested). Placing the hand in the world (the wrist triangulated with distortion) stays in Python
+tested). Placing the hand in the world (on its joints triangulated with distortion) stays in Python
 (:func:`handmvnet.predictor.place_in_world`): it is a few dozen flops of linear algebra per frame.
 
 **The mesh graph** (``export_mesh_onnx``, a separate file): ``joints`` (B, J, 3) metres → ``vertices``

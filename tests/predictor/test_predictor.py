@@ -156,6 +156,18 @@ def test_wrist_triangulated_with_distortion(rng):
     root_nd, _, _ = place_in_world(rel, torch.as_tensor(uv_bad)[None], mask, t(K), None,
                                    torch.as_tensor(cams)[None])
     assert float(np.linalg.norm(root_nd[0].numpy() - joints_world[0])) > 5e-5  # 0.15 mm here, 15x the bound
+    # the hand is placed on all its joints: a wrist 25 px off in every view (2.5 cm at this distance)
+    # misplaces the triangulated wrist, not the hand
+    uv_wrist = uv.copy()
+    uv_wrist[:, 0] += 25.0
+    root_w, joints_w, dlt_w = place_in_world(rel, torch.as_tensor(uv_wrist)[None], mask, t(K), t(dist),
+                                             torch.as_tensor(cams)[None])
+    assert float(np.linalg.norm(dlt_w[0, 0].numpy() - joints_world[0])) > 0.02
+    np.testing.assert_allclose(joints_w[0].numpy(), joints_world, atol=1e-3)
+    # without any triangulated joint but the wrist's views, the wrist places it (NaN with one view)
+    one = torch.tensor([[True, False, False, False]])
+    assert torch.isnan(place_in_world(rel, torch.as_tensor(uv)[None], one, t(K), t(dist),
+                                      torch.as_tensor(cams)[None])[0]).all()
 
 
 def test_mesh_stage_and_absolute_joints(setup):
@@ -175,7 +187,7 @@ def test_mesh_stage_and_absolute_joints(setup):
     p = pred.predict_frames(sample["images"], boxes, rig.intrinsics().numpy(), rig.distortion().numpy(),
                             rig.cam_from_world().numpy())
     assert p.vertices.shape == (1, hand.template_vertices.shape[0], 3) and torch.isfinite(p.vertices).all()
-    # the absolute joints are the root-relative ones rotated into the world and put at the wrist
+    # the absolute joints are the root-relative ones rotated into the world and placed (root = wrist)
     assert torch.allclose(p.joints[0, 0], p.root[0], atol=1e-6)
     rel = p.joints - p.joints[:, :1]
     assert torch.allclose(rel.norm(dim=-1), p.joints_rel.norm(dim=-1), atol=1e-5)

@@ -5,12 +5,12 @@ Three modes, chosen by what is given:
 * **HandMvNet checkpoint** (``--checkpoint C``, optionally ``--detector`` for the first boxes and
   re-detection): per frame, the shared :class:`~handmvnet.predictor.Predictor` crops every view by the
   checkpoint's own input spec (box rule, crop size, normalisation), runs the network, maps the 2D joints
-  to image pixels, places the hand in the rig's world frame (triangulated wrist, with distortion) and
+  to image pixels, places the hand in the rig's world frame (on its joints triangulated with distortion) and
   fits the mesh.
 * **keypoint-fusion checkpoint + detector** (``--detector mediapipe --checkpoint K``, K from
   ``handmvnet train --config configs/keypoint_fusion.yaml``): the detector in every view, the detections
   fused by the network (:func:`handmvnet.keypoints.fuse_keypoints`, with the rig's K, distortion and
-  extrinsics), the wrist triangulated with distortion, the mesh fitted. A model trained with calibration
+  extrinsics), the hand placed on its triangulated joints, the mesh fitted. A model trained with calibration
   needs ``--rig``; one trained without (``configs/keypoint_fusion_wo_cam.yaml``) runs without a rig and
   gives the hand root-relative in view 0's frame (it then needs the hand detected in view 0).
 * **detector alone** (``--detector``): the detections triangulated (RANSAC over views + LM with

@@ -103,9 +103,9 @@ def fuse_keypoints(
     Returns:
         :class:`FusedHands` (batch dimension B = 1 when the inputs had none).
     """
-    from ..geometry.projection import invert_rigid
+    from ..geometry.projection import invert_rigid, transform_points
     from ..network.keypoint_fusion import hint_points
-    from ..predictor import mesh_of, place_in_world, root_from_joints
+    from ..predictor import mesh_of, place_in_world
 
     pts = (
         torch.as_tensor(np.asarray(joints_2d, np.float64))
@@ -167,22 +167,14 @@ def fuse_keypoints(
     joints_rel = torch.where(covered[:, None, None], joints_rel, torch.full_like(joints_rel, float("nan")))
     result = FusedHands(joints_rel=joints_rel, covered=covered, view_mask=view_mask)
     if cfw is not None and K is not None:
-        wrist = torch.where(present[..., None], pts, torch.zeros_like(pts))
-        result.root, result.joints, _ = place_in_world(
-            joints_rel, wrist, present[..., 0], K, d, cfw, ref=0, dlt=False
-        )
-        # the root that puts the whole hand onto its triangulated joints (wrist triangulation: fallback)
+        seen = torch.where(present[..., None], pts, torch.zeros_like(pts))
+        # the RANSAC joints of the model's hint method, as the model itself sees them (view 0's frame)
         method = c.hint if getattr(c, "hint", "none") != "none" else "ransac"
-        tri = hint_points(wrist, conf, present, K, d, cam_from_ref, method, c.hint_threshold_px, True)
-        root_ref = root_from_joints(joints_rel, tri)
-        ok = torch.isfinite(root_ref).all(-1)
-        if bool(ok.any()):
-            root, joints, _ = place_in_world(
-                joints_rel, wrist, present[..., 0], K, d, cfw, ref=0, root_ref=torch.nan_to_num(root_ref),
-                dlt=False,
-            )
-            result.root = torch.where(ok[:, None], root, result.root)
-            result.joints = torch.where(ok[:, None, None], joints, result.joints)
+        tri = hint_points(seen, conf, present, K, d, cam_from_ref, method, c.hint_threshold_px, True)
+        tri_world = transform_points(invert_rigid(cfw[:, 0]), tri)
+        result.root, result.joints, _ = place_in_world(
+            joints_rel, seen, present[..., 0], K, d, cfw, ref=0, dlt=False, points=tri_world
+        )
     if hand_model is not None:
         result.vertices = mesh_of(hand_model, result.joints if result.joints is not None else joints_rel)
     return result

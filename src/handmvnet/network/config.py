@@ -99,8 +99,9 @@ class DecoderConfig:
 @dataclass
 class RootConfig:
     """Absolute root. ``branch``: the learned root branch (attention over the V wrist tokens).
-    ``triangulate``: with calibrated cameras, the predictor (:mod:`handmvnet.predictor`) triangulates
-    the predicted 2D wrist across views (with distortion) instead of using the root branch."""
+    ``triangulate``: with calibrated cameras, the predictor (:mod:`handmvnet.predictor`) places the hand
+    on its predicted 2D joints triangulated across views (with distortion) instead of using the root
+    branch."""
 
     branch: bool = False
     layers: int = 3

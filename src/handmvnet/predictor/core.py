@@ -13,10 +13,10 @@ Per batch:
 1. the network on crops (B, V, 3, S, S) cut by the model's input spec (:mod:`handmvnet.codec`);
 2. its 2D joints mapped from crop to full-image pixels (:func:`handmvnet.geometry.crops.img_from_crop`);
 3. root-relative 3D joints (B, J, 3) in the reference camera frame, as the network predicts them;
-4. with calibrated cameras (K, distortion, ``cam_from_world``): the 2D wrist triangulated across the
-   present views *with distortion* (:func:`handmvnet.geometry.triangulation.triangulate_cameras`) and
-   the hand placed there in the world frame (``root.triangulate``, the default), or else the learned
-   root branch; and the DLT of all 21 predicted 2D joints as the triangulation baseline;
+4. with calibrated cameras (K, distortion, ``cam_from_world``): the 21 predicted 2D joints triangulated
+   across the present views *with distortion* (:func:`handmvnet.geometry.triangulation.triangulate_cameras`)
+   and the hand placed onto them in the world frame (:func:`root_from_joints`; ``root.triangulate``, the
+   default), or else the learned root branch; that DLT is also the triangulation baseline;
 5. a mesh by inverse kinematics + skinning of the hand model (:func:`handmvnet.handmodel.ik.joints_to_mesh`).
 """
 
@@ -119,29 +119,35 @@ def root_from_joints(joints_rel: Tensor, points: Tensor, trim: float = 3.0, floo
 
 
 def place_in_world(joints_rel: Tensor, joints_2d: Tensor, view_mask: Tensor, K: Tensor, dist: Tensor | None,
-                   cam_from_world: Tensor, ref: int = 0, root_ref: Tensor | None = None, dlt: bool = True
-                   ) -> tuple[Tensor, Tensor, Tensor | None]:
+                   cam_from_world: Tensor, ref: int = 0, root_ref: Tensor | None = None, dlt: bool = True,
+                   points: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
     """Absolute hand in the world frame from root-relative joints and 2D joints of calibrated views.
 
     joints_rel (B, J, 3) m, reference camera frame; joints_2d (B, V, J, 2) distorted image px;
     view_mask (B, V) bool; K (B, V, 3, 3); dist (B, V, 5) or None; cam_from_world (B, V, 4, 4); ref the
-    reference view. The wrist is triangulated across the present views with distortion, unless
-    ``root_ref`` (B, 3) (a learned root, reference frame) is given. Returns root (B, 3), joints (B, J, 3)
-    and, with ``dlt``, the DLT of all 2D joints (B, J, 3) (NaN where fewer than two views), all world
-    frame, float32 on the CPU.
+    reference view. The hand is put onto its joints triangulated across the present views with
+    distortion (the DLT of ``joints_2d``, or ``points`` (B, J, 3) world frame where the caller
+    triangulated them otherwise; :func:`root_from_joints`), onto the triangulated wrist where no joint
+    has a point, or at ``root_ref`` (B, 3) (a learned root, reference frame) when that is given.
+    Returns root (B, 3), joints (B, J, 3) and, with ``dlt``, the DLT of all 2D joints (B, J, 3) (NaN
+    where fewer than two views), all world frame, float32 on the CPU.
     """
     K, c = K.double().cpu(), cam_from_world.double().cpu()
     d = None if dist is None else dist.double().cpu()
     pts = joints_2d.double().cpu()
     w = view_mask.double().cpu()[..., None].expand(pts.shape[:-1])  # (B, V, J)
     world_from_ref = invert_rigid(c[:, ref])  # (B, 4, 4)
+    rel_world = joints_rel.double().cpu() @ world_from_ref[:, :3, :3].transpose(-1, -2)
+    joints_dlt = triangulate_cameras(pts, K, d, c, weights=w) if (dlt or points is None) else None
     if root_ref is None:
-        root = triangulate_cameras(pts[:, :, :1], K, d, c, weights=w[..., :1])[:, 0]  # (B, 3)
+        root = root_from_joints(rel_world, joints_dlt if points is None else points.double().cpu())
+        lost = ~torch.isfinite(root).all(-1)
+        if bool(lost.any()):  # no joint triangulated: the wrist (NaN where fewer than two views saw it)
+            wrist = triangulate_cameras(pts[:, :, :1], K, d, c, weights=w[..., :1])[:, 0]  # (B, 3)
+            root = torch.where(lost[:, None], wrist, root)
     else:
         root = transform_points(world_from_ref, root_ref.double().cpu()[:, None])[:, 0]
-    rel_world = joints_rel.double().cpu() @ world_from_ref[:, :3, :3].transpose(-1, -2)
-    joints_dlt = triangulate_cameras(pts, K, d, c, weights=w).float() if dlt else None
-    return root.float(), (rel_world + root[:, None]).float(), joints_dlt
+    return root.float(), (rel_world + root[:, None]).float(), joints_dlt.float() if dlt else None
 
 
 class Predictor:
