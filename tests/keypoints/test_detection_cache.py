@@ -168,7 +168,7 @@ def test_mediapipe_config_trains_on_a_cache(dataset, tmp_path, capsys):
     capsys.readouterr()
     assert main(["train", "--config", cfg, "--out", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "random8" in err
+    assert len(err.splitlines()) == 1 and "real8" in err
     small = [
         "trainer.max_time=null",
         "trainer.max_steps=4",

@@ -1,20 +1,22 @@
 # Keypoint fusion (calibrated rigs) trained on MediaPipe's REAL detections of rendered samples, mixed with
-# generated batches, on a 2-core CPU in 15 minutes. First write the detection caches (renders of random
-# rigs that no evaluation uses; MediaPipe on every view; see handmvnet/keypoints/cache.py):
-#   handmvnet synth --out data/keypoints/random8 --rig random --views 8 --image-size 640x480 --samples 800 \
-#       --seed 1600 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2
-#   handmvnet keypoints detect --data data/keypoints/random8 --out data/keypoints/random8/detections.npz \
+# generated batches, on a 2-core CPU in 15 minutes. First write the detection caches (realistic renders of
+# random rigs that no evaluation uses: forearm, grasped objects, shadows, photographs behind; MediaPipe on
+# every view; see handmvnet/keypoints/cache.py):
+#   handmvnet synth --out data/keypoints/real8 --rig random --views 8 --image-size 640x480 --samples 800 \
+#       --seed 1600 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2 --style realistic
+#   handmvnet keypoints detect --data data/keypoints/real8 --out data/keypoints/real8/detections.npz \
 #       --workers 2
-#   handmvnet synth --out data/keypoints/random8b --rig random --views 8 --image-size 640x480 \
-#       --samples 2400 --seed 1610 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2
-#   handmvnet keypoints detect --data data/keypoints/random8b --out data/keypoints/random8b/detections.npz \
+#   handmvnet synth --out data/keypoints/real8b --rig random --views 8 --image-size 640x480 \
+#       --samples 2400 --seed 1610 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2 --style realistic
+#   handmvnet keypoints detect --data data/keypoints/real8b --out data/keypoints/real8b/detections.npz \
 #       --workers 2
-#   handmvnet synth --out data/keypoints/random4 --rig random --views 4 --image-size 640x480 --samples 300 \
-#       --seed 1500 --split-fractions 0,0,1 --no-masks
-#   handmvnet keypoints detect --data data/keypoints/random4 --out data/keypoints/random4/detections.npz
+#   handmvnet synth --out data/keypoints/real4 --rig random --views 4 --image-size 640x480 --samples 300 \
+#       --seed 1500 --split-fractions 0,0,1 --no-masks --no-vertices --workers 2 --style realistic
+#   handmvnet keypoints detect --data data/keypoints/real4 --out data/keypoints/real4/detections.npz --workers 2
 #   handmvnet train --config configs/keypoint_fusion_mediapipe.yaml
-# (on the shared 2-core CPU: rendering ~13 min with --workers 2, detecting ~8 min with --workers 2,
-# ~11 min with one detector process). 90 % of every batch are cache samples
+# (on the shared 2-core CPU: about 23 min for all of it before the training). For hands without a forearm
+# (the classic renders) add caches rendered without --style realistic to generator.detections: one model
+# then serves both (docs/keypoint_fusion.md, "Measured"). 90 % of every batch are cache samples
 # (a random subset of a rendered sample's views in random order), 10 % generated ones
 # (configs/keypoint_fusion.yaml's generator). The model adds to the preset the whole hint in every token
 # and the global branch (an MLP correction of the whole hinted hand): what MediaPipe gets wrong on a hand
@@ -33,8 +35,8 @@ generator:
   zoom: [0.5, 1.0]
   reference: first
   extra_joint_dropout: 0.02
-  detections: [data/keypoints/random8/detections.npz, data/keypoints/random8b/detections.npz,
-               data/keypoints/random4/detections.npz]
+  detections: [data/keypoints/real8/detections.npz, data/keypoints/real8b/detections.npz,
+               data/keypoints/real4/detections.npz]
   detections_fraction: 0.9
 batch_size: 64
 steps_per_epoch: 400

@@ -19,8 +19,8 @@ generator:
   zoom: [0.5, 1.0]
   reference: detected
   extra_joint_dropout: 0.02
-  detections: [data/keypoints/random8/detections.npz, data/keypoints/random8b/detections.npz,
-               data/keypoints/random4/detections.npz]
+  detections: [data/keypoints/real8/detections.npz, data/keypoints/real8b/detections.npz,
+               data/keypoints/real4/detections.npz]
   detections_fraction: 0.9
 batch_size: 64
 steps_per_epoch: 400
