@@ -179,6 +179,11 @@ def test_fuse_places_the_hand_at_the_triangulated_wrist():
     assert torch.isnan(f.root[4]).all() and torch.isnan(f.joints[5]).all()
     # the hint is exact on noise-free input and the untrained correction is zero: the joints themselves
     assert torch.allclose(f.joints[:4], b["joints_ref"][:4], atol=1e-3)
+    # the model hands back its hint's triangulated joints, which placed the hand (none for one view)
+    with torch.no_grad():
+        points = net(b["joints_2d"], conf, b["intrinsics"], b["dist"], b["cam_from_ref"]).points
+    assert torch.allclose(points[:4].float(), b["joints_ref"][:4], atol=1e-3)
+    assert torch.isnan(points[4:]).all()
 
 
 def test_root_from_joints_is_not_led_by_one_joint():

@@ -164,7 +164,7 @@ def test_wrist_triangulated_with_distortion(rng):
                                              torch.as_tensor(cams)[None])
     assert float(np.linalg.norm(dlt_w[0, 0].numpy() - joints_world[0])) > 0.02
     np.testing.assert_allclose(joints_w[0].numpy(), joints_world, atol=1e-3)
-    # without any triangulated joint but the wrist's views, the wrist places it (NaN with one view)
+    # one view: no joint is triangulated, no absolute hand
     one = torch.tensor([[True, False, False, False]])
     assert torch.isnan(place_in_world(rel, torch.as_tensor(uv)[None], one, t(K), t(dist),
                                       torch.as_tensor(cams)[None])[0]).all()

@@ -160,8 +160,6 @@ def detect_split(
     else:
         rows = _detect_rows(detector, where, side, progress)
         name = getattr(detector, "name", type(detector).__name__)
-    if not rows:
-        raise InputError(f"split '{split}' has no samples", data)
     return _assemble(rows, name)
 
 
@@ -222,8 +220,8 @@ def _detect_parallel(name: str, model: str | Path | None, where: tuple, side: st
     n = len(_dataset(data, format, split, views))
     n = n if limit is None else min(n, limit)
     if n == 0:
-        return [], name
-    workers = max(1, min(workers, n))
+        raise InputError(f"split '{split}' has no samples", data)
+    workers = min(workers, n)
     jobs = [(name, model, where, side, (k, workers)) for k in range(workers)]
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         parts = list(pool.map(_detect_shard, jobs))

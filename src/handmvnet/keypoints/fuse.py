@@ -26,10 +26,8 @@ class FusedHands:
     predict (some view has a detection; with a model without extrinsics, view 0 must have one);
     view_mask (B, V) bool: views with a detection; root (B, 3) and joints (B, J, 3) absolute, in the
     frame of ``cam_from_world``: the root that puts the whole hand onto the joints triangulated from
-    the views (RANSAC, the model's hint method; :func:`handmvnet.predictor.root_from_joints`), where
-    none is triangulated the wrist triangulated from the views that detected it
-    (:func:`handmvnet.predictor.place_in_world`); NaN where fewer than two views saw a joint, or None
-    without cameras;
+    the views (the model's own hint, else RANSAC; :func:`handmvnet.predictor.place_in_world`); NaN
+    where no joint was seen by two views, or None without cameras;
     vertices (B, N, 3) the hand model fitted to ``joints`` (else ``joints_rel``) or None.
     """
 
@@ -148,7 +146,7 @@ def fuse_keypoints(
         )
     cam_from_ref = None if cfw is None else cfw @ invert_rigid(cfw[:, :1])
     model = model.to(device).eval()
-    rel = []
+    rel, hinted = [], []
     for i in range(0, b, batch_size):
         sl = slice(i, i + batch_size)
         out = model(
@@ -160,6 +158,7 @@ def fuse_keypoints(
             None if world is None else world[sl].float(),
         )
         rel.append(out.joints.float().cpu())
+        hinted.append(None if out.points is None else out.points.double().cpu())
     joints_rel = torch.cat(rel) if rel else torch.zeros(0, NUM_JOINTS, 3)
     present = torch.isfinite(pts).all(-1) & (conf > 0)  # (B, V, J)
     view_mask = present.any(-1)
@@ -168,9 +167,11 @@ def fuse_keypoints(
     result = FusedHands(joints_rel=joints_rel, covered=covered, view_mask=view_mask)
     if cfw is not None and K is not None:
         seen = torch.where(present[..., None], pts, torch.zeros_like(pts))
-        # the RANSAC joints of the model's hint method, as the model itself sees them (view 0's frame)
-        method = c.hint if getattr(c, "hint", "none") != "none" else "ransac"
-        tri = hint_points(seen, conf, present, K, d, cam_from_ref, method, c.hint_threshold_px, True)
+        # the joints the model's hint triangulated (view 0's frame), else RANSAC of the detections
+        if hinted and all(h is not None for h in hinted):
+            tri = torch.cat(hinted)
+        else:
+            tri = hint_points(seen, conf, present, K, d, cam_from_ref, "ransac", c.hint_threshold_px, True)
         tri_world = transform_points(invert_rigid(cfw[:, 0]), tri)
         result.root, result.joints, _ = place_in_world(
             joints_rel, seen, present[..., 0], K, d, cfw, ref=0, dlt=False, points=tri_world

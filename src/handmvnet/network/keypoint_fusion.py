@@ -167,15 +167,16 @@ def keypoint_features(
         parts += [ray * keep, pe_crop[..., None, :].expand(*pts.shape[:-1], 10)]
         if cam_from_ref is not None:
             c = cam_from_ref.double()
-            more, base, rotation = _extrinsic_features(pts, confidence, present, keep, K, d, c, norm, ray,
-                                                       hint, hint_threshold_px, hand_context, hint_fallback)
+            more, base, rotation, points = _extrinsic_features(pts, confidence, present, keep, K, d, c, norm,
+                                                               ray, hint, hint_threshold_px, hand_context,
+                                                               hint_fallback)
             parts += more
             glob = None
             if world is not None:
                 more, glob = _world_tokens(world, has_world, (c, rotation, base, hint != "none"))
                 parts += more
             return KeypointInputs(torch.cat(parts, -1).float(), view_mask, base.float(), rotation.float(),
-                                  glob)
+                                  glob, points if hint != "none" else None)
     if world is not None:
         parts += _world_tokens(world, has_world)[0]
     eye = torch.eye(3).expand(joints_2d.shape[0], 3, 3)
@@ -262,13 +263,15 @@ class KeypointInputs:
     has no hint, everywhere without one), which a ``residual`` model corrects, and ``rotation``
     (B, 3, 3) ref_from_hand, which turns the network's output into view 0's frame (identity without a
     hand frame); ``world`` (B, 3·J + 1) or None: the mean aligned world hand for the global branch
-    (``use_world`` with extrinsics, :func:`_world_summary`)."""
+    (``use_world`` with extrinsics, :func:`_world_summary`); ``points`` (B, J, 3) or None: the hint's
+    triangulated joints in view 0's frame (NaN where none; None without a hint), for placing the hand."""
 
     features: Tensor
     view_mask: Tensor
     base: Tensor
     rotation: Tensor
     world: Tensor | None = None
+    points: Tensor | None = None
 
     def to(self, device: torch.device | str) -> KeypointInputs:
         return KeypointInputs(
@@ -277,6 +280,7 @@ class KeypointInputs:
             self.base.to(device),
             self.rotation.to(device),
             None if self.world is None else self.world.to(device),
+            None if self.points is None else self.points.to(device),
         )
 
 
@@ -324,9 +328,10 @@ def _extrinsic_features(
     threshold_px: float,
     context: bool = False,
     fallback: bool = False,
-) -> tuple[list[Tensor], Tensor, Tensor]:
+) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
     """The features that need the cameras' poses, in the hand frame (module docstring), the hint
-    relative to the anchor (B, J, 3) and ref_from_hand (B, 3, 3); float64.
+    relative to the anchor (B, J, 3), ref_from_hand (B, 3, 3) and the hint's points in view 0's frame
+    (B, J, 3, NaN where none); float64.
 
     pts (B, V, J, 2) px with 0 where missing; norm (B, V, J, 2) undistorted normalised coordinates;
     ray (B, V, J, 3) unit camera-frame rays.
@@ -341,7 +346,7 @@ def _extrinsic_features(
     lo = torch.where(present[..., None], pts, torch.full_like(pts, float("inf"))).amin(-2)
     hi = torch.where(present[..., None], pts, torch.full_like(pts, float("-inf"))).amax(-2)
     extent = torch.nan_to_num((hi - lo).amax(-1), nan=1.0, posinf=1.0, neginf=1.0).clamp_min(1.0)  # (B, V)
-    x = hint_points(pts, confidence, present, K, dist, cam_from_ref, method, threshold_px, fallback)
+    x = points = hint_points(pts, confidence, present, K, dist, cam_from_ref, method, threshold_px, fallback)
     ok = torch.isfinite(x).all(-1)  # (B, J)
     x = torch.where(ok[..., None], x, torch.zeros_like(x))
     # anchor a: the mean triangulated joint, or else a point on the first seen view's mean ray at the
@@ -372,7 +377,7 @@ def _extrinsic_features(
     pose = torch.cat([c, r[..., :, 0], r[..., :, 1]], -1)  # (B, V, 9)
     parts = [d, moment, pose[..., None, :].expand(b, v, nj, 9)]
     if method == "none":
-        return parts, torch.zeros(b, nj, 3, dtype=x.dtype), ref_from_hand
+        return parts, torch.zeros(b, nj, 3, dtype=x.dtype), ref_from_hand, points
     # q: the point of each viewing line closest to the anchor (relative to it)
     q = (c[..., None, :] + ((-c[..., None, :]) * d).sum(-1, keepdim=True) * d) * keep
     hint_rel = hand((x - anchor[:, None]) * ok[..., None])  # (B, J, 3)
@@ -386,7 +391,7 @@ def _extrinsic_features(
     if context:  # the whole hinted hand in every token
         whole = torch.cat([hint_rel.reshape(b, nj * 3), (~ok).double()], -1)  # (B, 4·J)
         parts.append(whole[:, None, None].expand(b, v, nj, 4 * nj))
-    return parts, hint_rel, ref_from_hand
+    return parts, hint_rel, ref_from_hand, points
 
 
 def inputs_for(
@@ -421,10 +426,12 @@ def inputs_for(
 @dataclass
 class KeypointFusionOutput:
     """What :class:`KeypointFusionNet` returns: joints (B, J, 3) metres, root-relative (wrist at 0),
-    view 0's camera frame; view_mask (B, V) bool, the views that had a detection."""
+    view 0's camera frame; view_mask (B, V) bool, the views that had a detection; points (B, J, 3) or
+    None: the triangulation hint's joints (view 0's frame, NaN where none; None without a hint)."""
 
     joints: Tensor
     view_mask: Tensor
+    points: Tensor | None = None
 
 
 class KeypointFusionNet(nn.Module):
@@ -535,7 +542,7 @@ class KeypointFusionNet(nn.Module):
         joints = joints @ inputs.rotation.transpose(-1, -2)  # view 0's frame
         joints = joints - joints[:, :1]
         joints = torch.where(mask.any(1)[:, None, None], joints, torch.full_like(joints, float("nan")))
-        return KeypointFusionOutput(joints=joints, view_mask=mask)
+        return KeypointFusionOutput(joints=joints, view_mask=mask, points=inputs.points)
 
     def forward(
         self,

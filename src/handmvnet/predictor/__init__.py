@@ -2,13 +2,13 @@
 :class:`Predictor` (views → network → 2D image px → 3D → mesh) and crop-box tracking."""
 
 from .core import (
-                   Prediction,
-                   Predictor,
-                   mesh_of,
-                   parse_views,
-                   place_in_world,
-                   resolve_device,
-                   root_from_joints,
+    Prediction,
+    Predictor,
+    mesh_of,
+    parse_views,
+    place_in_world,
+    resolve_device,
+    root_from_joints,
 )
 from .tracking import BoxTracker, TrackerSettings, centre_boxes, clamp_box
 

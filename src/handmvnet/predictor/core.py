@@ -127,8 +127,8 @@ def place_in_world(joints_rel: Tensor, joints_2d: Tensor, view_mask: Tensor, K: 
     view_mask (B, V) bool; K (B, V, 3, 3); dist (B, V, 5) or None; cam_from_world (B, V, 4, 4); ref the
     reference view. The hand is put onto its joints triangulated across the present views with
     distortion (the DLT of ``joints_2d``, or ``points`` (B, J, 3) world frame where the caller
-    triangulated them otherwise; :func:`root_from_joints`), onto the triangulated wrist where no joint
-    has a point, or at ``root_ref`` (B, 3) (a learned root, reference frame) when that is given.
+    triangulated them otherwise; :func:`root_from_joints`; NaN where no joint has a point), or at
+    ``root_ref`` (B, 3) (a learned root, reference frame) when that is given.
     Returns root (B, 3), joints (B, J, 3) and, with ``dlt``, the DLT of all 2D joints (B, J, 3) (NaN
     where fewer than two views), all world frame, float32 on the CPU.
     """
@@ -138,13 +138,10 @@ def place_in_world(joints_rel: Tensor, joints_2d: Tensor, view_mask: Tensor, K: 
     w = view_mask.double().cpu()[..., None].expand(pts.shape[:-1])  # (B, V, J)
     world_from_ref = invert_rigid(c[:, ref])  # (B, 4, 4)
     rel_world = joints_rel.double().cpu() @ world_from_ref[:, :3, :3].transpose(-1, -2)
-    joints_dlt = triangulate_cameras(pts, K, d, c, weights=w) if (dlt or points is None) else None
+    need = dlt or (root_ref is None and points is None)
+    joints_dlt = triangulate_cameras(pts, K, d, c, weights=w) if need else None
     if root_ref is None:
         root = root_from_joints(rel_world, joints_dlt if points is None else points.double().cpu())
-        lost = ~torch.isfinite(root).all(-1)
-        if bool(lost.any()):  # no joint triangulated: the wrist (NaN where fewer than two views saw it)
-            wrist = triangulate_cameras(pts[:, :, :1], K, d, c, weights=w[..., :1])[:, 0]  # (B, 3)
-            root = torch.where(lost[:, None], wrist, root)
     else:
         root = transform_points(world_from_ref, root_ref.double().cpu()[:, None])[:, 0]
     return root.float(), (rel_world + root[:, None]).float(), joints_dlt.float() if dlt else None
