@@ -87,8 +87,31 @@ def test_network_rows_and_its_dlt(setup, tmp_path, capsys):
     assert info["methods"]["handmvnet"]["covered"] == N
     pred = np.load(out / "handmvnet.npz")
     dlt = np.load(out / "handmvnet_dlt.npz")
-    # HandMvNet's joints are placed at the DLT of its own 2D wrist
-    np.testing.assert_allclose(pred["joints"][:, 0], dlt["joints"][:, 0], atol=1e-6)
+    # HandMvNet's joints are its root-relative hand moved onto the DLT of its own 2D joints: never
+    # further from those, on the whole, than with the wrist put on its own triangulated point
+    d_all = np.linalg.norm(pred["joints"] - dlt["joints"], axis=-1).mean()
+    wrist_put = pred["joints"] - pred["joints"][:, :1] + dlt["joints"][:, :1]
+    assert d_all <= np.linalg.norm(wrist_put - dlt["joints"], axis=-1).mean() + 1e-6
+
+
+def test_network_row_is_placed_on_all_its_joints_not_the_wrist(setup):
+    """A network whose 2D wrist is 25 px off in every view, its other joints exact: the wrist's DLT
+    is centimetres off, the placed hand (all joints' DLT, one trimming step) within a millimetre."""
+    from handmvnet.commands.baseline import _add_network_methods, _Samples
+    from handmvnet.data.registry import build_dataset
+
+    ds_root, _, _ = setup
+    samples = _Samples(build_dataset("native", ds_root, "test"), N, False)
+    j2d = [p.copy() for p in samples.joints_2d]
+    for p in j2d:
+        p[:, 0] += 25.0
+    net = {"joints_rel": samples.joints - samples.joints[:, :1], "joints_2d": j2d}
+    methods: dict = {}
+    _add_network_methods(methods, net, samples, threshold=15.0)
+    wrist_err = np.linalg.norm(methods["handmvnet_dlt"]["joints"][:, 0] - samples.joints[:, 0], axis=-1)
+    placed_err = np.linalg.norm(methods["handmvnet"]["joints"] - samples.joints, axis=-1).mean(-1)
+    assert wrist_err.min() > 0.01
+    assert placed_err.max() < 1e-3
 
 
 def test_all_rows_in_one_table(setup, tmp_path, capsys):

@@ -7,8 +7,9 @@ Methods (rows), each giving absolute 3D joints in view 0's camera frame (metres)
   Table 1 baseline);
 * ``MediaPipe-RANSAC``: the same detections, RANSAC over views, then Levenberg–Marquardt refinement with
   distortion (:mod:`handmvnet.detectors.multiview`);
-* ``HandMvNet`` (with ``--checkpoint``): the network's root-relative joints placed at the DLT of its own
-  2D wrist; ``DLT of HandMvNet's 2D``: the DLT of all its 2D joints (what ``handmvnet eval`` reports).
+* ``HandMvNet`` (with ``--checkpoint``): the network's root-relative joints placed on the DLT of its own
+  2D joints (:func:`handmvnet.predictor.root_from_joints`, as ``eval`` and ``infer`` place it);
+  ``DLT of HandMvNet's 2D``: the DLT of all its 2D joints (what ``handmvnet eval`` reports).
 
 A detector misses views; a joint seen in fewer than two views cannot be triangulated, and a sample counts
 as covered only when all 21 joints are. **Coverage** (covered / all samples) is a column, each method is
@@ -342,18 +343,22 @@ def network_outputs(checkpoint: str, data: str, format: str, split: str, views: 
 
 def _add_network_methods(methods: dict, net: dict, samples: _Samples, threshold: float) -> None:
     import numpy as np
+    import torch
 
     from ..detectors import triangulate_joints
+    from ..predictor import root_from_joints
 
-    placed, dlt = [], []
+    dlt = []
     for i in range(samples.n):
         pts = net["joints_2d"][i][: len(samples.K[i])]
         t = triangulate_joints(pts, None, samples.K[i], samples.dist[i], samples.cam_from_ref[i],
                                method="dlt", refine=False, threshold_px=threshold)
         dlt.append(t.joints_world)
-        placed.append(net["joints_rel"][i] + t.joints_world[:1])
-    methods["handmvnet"] = {"label": "HandMvNet", "joints": np.stack(placed)}
-    methods["handmvnet_dlt"] = {"label": "DLT of HandMvNet's 2D", "joints": np.stack(dlt)}
+    dlt = np.stack(dlt)  # (N, J, 3) view 0's frame, as the root-relative joints
+    rel = torch.as_tensor(net["joints_rel"], dtype=torch.float64)
+    root = root_from_joints(rel, torch.as_tensor(dlt, dtype=torch.float64)).numpy()
+    methods["handmvnet"] = {"label": "HandMvNet", "joints": net["joints_rel"] + root[:, None]}
+    methods["handmvnet_dlt"] = {"label": "DLT of HandMvNet's 2D", "joints": dlt}
 
 
 # --------------------------------------------------------------------------------------------- scores
@@ -420,7 +425,9 @@ def score_methods(methods: dict[str, dict[str, Any]], gt_joints, gt_vertices, ha
              "MediaPipe-DLT: linear DLT weighted by each view's confidence × the probability that its "
              f"hand is the side asked for; MediaPipe-RANSAC: the same weights, RANSAC over view pairs per "
              f"joint ({threshold:g} px inliers; a joint without a consensus falls back to DLT), then LM "
-             "refinement with distortion. HandMvNet's joints are placed at the DLT of its own 2D wrist."]
+             "refinement with distortion. HandMvNet's joints are placed on the DLT of its own 2D joints "
+             "(the mean offset of the triangulated joints, one outlier-trimming step), as in eval and "
+             "infer."]
     if hand_model is not None:
         notes.append("Vertex columns: the open hand template fitted to each method's joints by inverse "
                      "kinematics, against the dataset's vertices.")
