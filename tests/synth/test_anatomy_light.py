@@ -117,6 +117,24 @@ def test_forearm_joins_the_wrist_and_follows_its_rotation(gen):
         assert np.linalg.norm(sections[-1] - sections[0]) > 0.2  # a forearm, not a stub
 
 
+def test_forearm_is_as_wide_as_the_hand_at_the_wrist():
+    """No mannequin's neck: where the tube starts, its width and depth are the template's own wrist
+    section (within 10 %), and it widens towards the elbow like an adult forearm (70-90 mm)."""
+    from handmvnet.handmodel.open_template import open_template
+
+    rest, _ = forearm_rest()
+    ring = rest[:-1].reshape(-1, 20, 3)
+    hand = open_template("right").vertices.astype(np.float64)
+    x = ring[0, 0, 0]
+    cut = hand[np.abs(hand[:, 0] - x) < 0.003]
+    for axis in (1, 2):  # thickness (y), width (z)
+        arm_extent = np.ptp(ring[0, :, axis])
+        hand_extent = np.ptp(cut[:, axis])
+        assert abs(arm_extent - hand_extent) < 0.1 * hand_extent
+    elbow = ring[np.argmin(np.abs(ring[:, 0, 0] + 0.27))]
+    assert 0.07 < np.ptp(elbow[:, 2]) < 0.09
+
+
 def test_zero_bend_forearm_is_straight_behind_the_wrist():
     rest, _ = forearm_rest()
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -241,6 +259,7 @@ def test_an_arm_that_would_go_through_the_table_rests_on_it():
 def test_the_arm_never_goes_through_the_table(gen):
     for index in range(4):
         rng, rig, verts, joints, palm, rot = posed(gen, index)
-        under = S.table_plane(rng, joints[:, 2].min() - 0.01, centre=joints.mean(0))
+        # just under the hand's skin (as compose_scene puts a table), where the arm would dip through it
+        under = S.table_plane(rng, verts[:, 2].min() - 0.004, centre=joints.mean(0))
         objects, _ = compose_scene(gen, rng, rig, verts, joints, rot, palm, table=under)
         assert objects[1].vertices[:, 2].min() >= under.vertices[0, 2] - 1e-9

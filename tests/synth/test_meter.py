@@ -165,3 +165,19 @@ def test_views_with_a_hidden_hand_are_counted_apart(rendered, tmp_path):
     assert r.found == len(flat) - 1 and r.found_unhidden == len(flat) - 2
     assert r.detection_rate_unhidden == pytest.approx((len(flat) - 2) / (len(flat) - 1), abs=1e-12)
     assert "hand unhidden" in r.table("x")
+
+
+def test_the_forearm_does_not_hide_the_hand(tmp_path):
+    """With a forearm (realistic style), the stub of the hand mesh behind the wrist lies inside the arm;
+    it does not count, so a free hand stays unhidden in the views that see it whole, and counting the
+    stub would call it hidden."""
+    root = tmp_path / "arm"
+    generate_dataset(SynthConfig(rig="mvhand", image_size=(320, 240), seed=4, occluder_probability=0.0,
+                                 table_probability=0.0, style="realistic"), root, 2, progress=False)
+    for sid in list_samples(root):
+        s = read_sample(root, sid, masks=True)
+        whole = labelled_inside(s).all(-1).astype(bool)
+        assert whole.any()
+        assert (unhidden_fraction(s)[whole] >= 0.9).all()
+        s.pop("joints_world")  # every vertex counted: the stub inside the arm is "hidden"
+        assert (unhidden_fraction(s)[whole] < 0.97).all()

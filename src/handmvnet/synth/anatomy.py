@@ -22,13 +22,17 @@ import numpy as np
 from ..skeleton import FINGERS
 
 #: Forearm sections: axial position (template x, metres) and elliptic half-axes (z: width, y: thickness).
+#: At the wrist the tube has the template's own wrist section (54 × 35 mm, about an adult wrist's breadth
+#: and depth), widening to about 71 × 51 mm at mid-forearm and 81 × 63 mm at the elbow, adult averages.
+#: (A tube 20 % thinner, narrower than the hand it holds, gave the renders a mannequin's neck at the
+#: wrist; MediaPipe found 80.5 % of the free-hand views with it, 86 % with this arm.)
 #: Past the elbow (≈ 0.27 m) the arm goes on, straight, to 0.5 m, so that it leaves the frame in nearly
 #: every view as a real arm does instead of ending in mid-air (measured with the realism meter: MediaPipe
 #: found 77.7 % of the views with the arm cut at the elbow, 80.1 % with it leaving the frame).
 FOREARM_SECTIONS = np.array([
-    [-0.012, 0.0215, 0.0140], [-0.030, 0.0240, 0.0158], [-0.050, 0.0256, 0.0174], [-0.080, 0.0270, 0.0190],
-    [-0.120, 0.0292, 0.0212], [-0.170, 0.0320, 0.0240], [-0.220, 0.0340, 0.0262], [-0.270, 0.0350, 0.0272],
-    [-0.340, 0.0355, 0.0280], [-0.420, 0.0360, 0.0288], [-0.500, 0.0365, 0.0295],
+    [-0.012, 0.0269, 0.0175], [-0.030, 0.0298, 0.0196], [-0.050, 0.0316, 0.0215], [-0.080, 0.0330, 0.0232],
+    [-0.120, 0.0353, 0.0256], [-0.170, 0.0380, 0.0285], [-0.220, 0.0398, 0.0306], [-0.270, 0.0403, 0.0313],
+    [-0.340, 0.0408, 0.0322], [-0.420, 0.0414, 0.0331], [-0.500, 0.0420, 0.0339],
 ])  # fmt: skip
 FOREARM_RING = 20
 #: The bend at the wrist blends in between these axial positions (metres behind the wrist joint).

@@ -48,6 +48,8 @@ MIN_UNHIDDEN = 0.9
 #: MANO21 joints whose MediaPipe landmark means the same anatomical point: the wrist, the thumb's MCP and
 #: IP, each finger's MCP, PIP and DIP (not the thumb CMC, 1, nor the tips 4, 8, 12, 16, 20).
 AGREED_JOINTS = (0, 2, 3, 5, 6, 7, 9, 10, 11, 13, 14, 15, 17, 18, 19)
+#: MANO21 index of the middle finger's MCP (the wrist → middle-MCP direction points into the hand).
+MIDDLE_MCP = 9
 
 
 @dataclass
@@ -176,8 +178,10 @@ def unhidden_fraction(sample: dict[str, Any], tolerance_px: int = 1) -> np.ndarr
 
     A vertex on the far side of the hand lands on the hand's own pixels, so self-occlusion does not
     count; a vertex behind another object (the held one, the forearm, a standing object) lands on that
-    object's pixels. The mask is grown by ``tolerance_px`` pixels so that silhouette vertices, which
-    project onto the boundary, count as on it."""
+    object's pixels. Only the vertices on the fingers' side of the wrist count (the plane through the
+    wrist joint normal to the wrist → middle-MCP direction): the stub of a mesh behind the wrist lies
+    inside the forearm, which rightly covers it. The mask is grown by ``tolerance_px`` pixels so that
+    silhouette vertices, which project onto the boundary, count as on it."""
     import cv2
     import torch
 
@@ -187,8 +191,13 @@ def unhidden_fraction(sample: dict[str, Any], tolerance_px: int = 1) -> np.ndarr
     verts, masks = sample.get("vertices_world"), sample.get("masks")
     if verts is None or masks is None or any(m is None for m in masks):
         return None
+    verts = np.asarray(verts, np.float64)
+    joints = sample.get("joints_world")
+    if joints is not None:
+        joints = np.asarray(joints, np.float64)
+        verts = verts[(verts - joints[0]) @ (joints[MIDDLE_MCP] - joints[0]) >= 0.0]
     cfw = torch.from_numpy(np.asarray(sample["cam_from_world"], np.float64))
-    pts = torch.from_numpy(np.asarray(verts, np.float64))[None].expand(len(cfw), -1, -1)
+    pts = torch.from_numpy(verts)[None].expand(len(cfw), -1, -1)
     cam = transform_points(cfw, pts)  # (V, N, 3)
     uv = project_points(cam, torch.from_numpy(np.asarray(sample["intrinsics"], np.float64)),
                         torch.from_numpy(np.asarray(sample["dist"], np.float64))).numpy()
