@@ -263,3 +263,54 @@ def test_the_arm_never_goes_through_the_table(gen):
         under = S.table_plane(rng, verts[:, 2].min() - 0.004, centre=joints.mean(0))
         objects, _ = compose_scene(gen, rng, rig, verts, joints, rot, palm, table=under)
         assert objects[1].vertices[:, 2].min() >= under.vertices[0, 2] - 1e-9
+
+
+def test_sleeve_covers_the_arm_from_its_cuff(gen):
+    """A sleeve lies a few millimetres outside the skin from its cuff to the arm's far end, wound
+    outwards, closed down to the skin at the cuff; the hand and the arm before the cuff stay bare."""
+    from dataclasses import replace
+
+    from handmvnet.synth.anatomy import FOREARM_RING, FOREARM_SECTIONS
+
+    rng, rig, verts, joints, palm, rot = posed(gen, 0)
+    bare, _ = compose_scene(gen, rng, rig, verts, joints, rot, palm, table=False)
+    assert not any(o.object_id == ARM_ID for o in bare[2:])  # no sleeves unless asked for
+    sleeved = SampleGenerator(replace(gen.config, sleeve_probability=1.0), renderer=gen.renderer)
+    cuffs = set()
+    for index in range(6):
+        rng, rig, verts, joints, palm, rot = posed(sleeved, index)
+        objects, _ = compose_scene(sleeved, rng, rig, verts, joints, rot, palm, table=False)
+        arm = objects[1]
+        sleeves = [o for o in objects[2:] if o.object_id == ARM_ID]
+        assert len(sleeves) == 1
+        sleeve = sleeves[0]
+        assert sleeve.material is not arm.material and not sleeve.material.skin
+        rings = arm.vertices[:-1].reshape(-1, FOREARM_RING, 3)
+        centres = rings.mean(1)
+        n = (len(sleeve.vertices) - 1 - FOREARM_RING) // FOREARM_RING  # sleeve sections
+        cuff = len(rings) - n
+        cuffs.add(cuff)
+        assert 1 <= cuff and -FOREARM_SECTIONS[cuff, 0] >= 0.02  # behind the wrist, never over the hand
+        outer = sleeve.vertices[: n * FOREARM_RING].reshape(n, FOREARM_RING, 3)
+        gap = np.linalg.norm(outer - centres[cuff:, None], axis=-1) - np.linalg.norm(
+            rings[cuff:] - centres[cuff:, None], axis=-1)
+        assert (gap > 0.002).all() and (gap < 0.012).all()
+        np.testing.assert_allclose(sleeve.vertices[-FOREARM_RING:], rings[cuff], atol=1e-12)  # the cuff edge
+        mesh = trimesh.Trimesh(sleeve.vertices, sleeve.faces, process=False)
+        # the first faces run along the sleeve, section by section, at the first ring position
+        along = mesh.face_normals[: 2 * (n - 1)]
+        mid = (centres[cuff:-1] + centres[cuff + 1:]) / 2  # (n - 1, 3) between sections
+        radial = sleeve.vertices[sleeve.faces[: 2 * (n - 1)]].mean(1) - np.repeat(mid, 2, axis=0)
+        assert ((along * radial).sum(1) > 0).all()
+    assert len(cuffs) >= 2  # cuffs at different heights
+
+
+def test_sleeve_is_part_of_a_sequence_scene():
+    from handmvnet.synth.sequence import _sequence
+
+    def sleeve_of(p):
+        return _sequence(SampleGenerator(SynthConfig(rig="mvhand", image_size=(96, 72), sequence_frames=3,
+                                                     style="realistic", sleeve_probability=p)), 0)["sleeve"]
+
+    assert isinstance(sleeve_of(1.0), S.Sleeve)  # drawn once: the same sleeve in every frame
+    assert sleeve_of(0.0) is None

@@ -103,9 +103,23 @@ def test_style_is_checked(tmp_path, capsys):
     assert "--style" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv,message", [
+    (["--sleeves", "1.5", "--style", "realistic"], "--sleeves must be a probability in [0, 1], got 1.5"),
+    (["--sleeves", "0.5"], "--sleeves needs --style realistic"),
+])
+def test_sleeves_are_checked(tmp_path, capsys, argv, message):
+    assert main(["synth", "--out", str(tmp_path / "s"), "--samples", "1", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "s").exists()
+
+
 def test_settings_added_later_are_left_out_of_old_fingerprints():
     # a folder written before --style and --sequence existed carries neither key: it must still resume
     old = SynthConfig(rig="mvhand", seed=3).fingerprint()
     assert "style" not in old and "sequence_frames" not in old and "fps" not in old
     assert SynthConfig(rig="mvhand", seed=3, style="realistic").fingerprint()["style"] == "realistic"
     assert SynthConfig(rig="mvhand", seed=3, sequence_frames=4).fingerprint()["sequence_frames"] == 4
+    assert "sleeve_probability" not in old  # sleeves off: the folders of earlier versions resume
+    assert SynthConfig(rig="mvhand", seed=3, style="realistic",
+                       sleeve_probability=0.4).fingerprint()["sleeve_probability"] == 0.4

@@ -87,6 +87,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backgrounds", default=None, help="folder of background images (else procedural)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
     p.add_argument("--occluders", type=float, default=0.5, help="probability of occluding objects")
+    p.add_argument("--sleeves", type=float, default=0.0, metavar="P",
+                   help="realistic style: probability that the forearm is in a sleeve, its cuff 3-12 cm "
+                        "behind the wrist, in a fabric colour (default 0: bare forearms; see "
+                        "docs/native_format.md for what it changes)")
     p.add_argument("--no-vertices", action="store_true", help="do not store mesh vertices")
     p.add_argument("--no-masks", action="store_true", help="do not store hand masks")
     p.add_argument("--depth", action="store_true", help="also store depth maps (16-bit PNG, millimetres)")
@@ -118,6 +122,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--views must be at least 1, got {args.views}")
     if not 0 <= args.occluders <= 1:
         raise InputError(f"--occluders must be a probability in [0, 1], got {args.occluders}")
+    if not 0 <= args.sleeves <= 1:
+        raise InputError(f"--sleeves must be a probability in [0, 1], got {args.sleeves}")
+    if args.sleeves > 0 and args.style != "realistic":
+        raise InputError("--sleeves needs --style realistic (the classic hand has no forearm)")
     rig = args.rig
     if args.units is not None:
         from pathlib import Path
@@ -130,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
                          side=args.side, occluder_probability=args.occluders,
                          store_vertices=not args.no_vertices, store_masks=not args.no_masks,
                          store_depth=args.depth, target=args.target, spread=args.spread,
-                         sequence_frames=args.sequence, fps=args.fps, style=args.style)
+                         sequence_frames=args.sequence, fps=args.fps, style=args.style,
+                         sleeve_probability=args.sleeves)
     result = generate_dataset(config, args.out, samples, workers=args.workers,
                               split_fractions=args.split_fractions, progress=not args.quiet)
     print(f"{result['root']}: {result['generated']} sample(s) rendered, {result['skipped']} already there")

@@ -62,19 +62,22 @@ def sample_skin(gen: Any, rng: np.random.Generator) -> S.Material:
 def compose_scene(gen: Any, rng: np.random.Generator, rig: Any, verts: np.ndarray, joints: np.ndarray,
                   rotation: np.ndarray, palm: np.ndarray, lighting: S.Lighting | None = None,
                   skin: S.Material | None = None, bend: np.ndarray | None = None,
-                  table: MeshObject | None | bool = True, occluders: bool = True, held: Any = None
-                  ) -> tuple[list[MeshObject], S.Lighting]:
+                  table: MeshObject | None | bool = True, occluders: bool = True, held: Any = None,
+                  sleeve: S.Sleeve | None | bool = True) -> tuple[list[MeshObject], S.Lighting]:
     """Objects (the hand first, then its forearm) and lights of one sample.
 
     ``verts`` (N, 3), ``joints`` (21, 3) world metres; ``rotation`` (3, 3) the hand's global rotation;
-    ``palm`` (3,) its palm normal. ``lighting``, ``skin``, ``bend`` (3, 3) and ``table`` are drawn when
-    None / True (``table`` False: no support surface; a MeshObject: that one).
+    ``palm`` (3,) its palm normal. ``lighting``, ``skin``, ``bend`` (3, 3), ``table`` and ``sleeve`` are
+    drawn when None / True (``table`` False: no support surface; a MeshObject: that one; ``sleeve``
+    None or False: a bare forearm).
     """
     cfg = gen.config
     lighting = S.sample_lighting(rng) if lighting is None else lighting
     skin = sample_skin(gen, rng) if skin is None else skin
     if bend is None:
         bend = S.choose_forearm_bend(rng, rotation, joints[0], rig.camera_centres(), cfg.side)
+    if sleeve is True:
+        sleeve = S.sample_sleeve(rng, cfg.sleeve_probability)
     scale = hand_scale(gen, joints)
     objects = S.dress_hand(verts, gen.faces, gen.rest_vertices, joints, rotation, skin, cfg.side, bend,
                            _static(gen)["forearm"], scale)
@@ -100,6 +103,9 @@ def compose_scene(gen: Any, rng: np.random.Generator, rig: Any, verts: np.ndarra
 
     spheres = [hand_spheres(joints, scale), S.forearm_spheres(objects[1])]
     spheres += [S.object_spheres(o) for o in objects[2:] if o.object_id != S.BACKDROP_ID]
+    if sleeve:  # over the arm as it lies; shaded by the arm's spheres, not a sphere of its own
+        objects.append(S.sleeve_mesh(objects[1], sleeve, scale,
+                                     None if table is None else float(table.vertices[0, 2])))
     S.add_ambient_occlusion(objects, np.concatenate(spheres), None if table is None else
                             float(table.vertices[0, 2]))
     for obj in objects:  # shadows, ambient occlusion and Fresnel highlights on everything

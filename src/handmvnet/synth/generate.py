@@ -90,6 +90,8 @@ class SynthConfig:
     side: str = "right"
     occluder_probability: float = 0.5
     table_probability: float = 0.6
+    #: realistic style: how often the forearm is in a sleeve (:func:`handmvnet.synth.scene.sample_sleeve`)
+    sleeve_probability: float = 0.0
     store_vertices: bool = True
     store_masks: bool = True
     store_depth: bool = False
@@ -104,8 +106,8 @@ class SynthConfig:
     def fingerprint(self) -> dict[str, Any]:
         """The JSON-able settings that must match when resuming. Settings added later are left out at
         their defaults (placement keys when not given, the style when classic, the sequence keys for
-        independent samples), so a folder written before they existed resumes: it renders the same
-        samples."""
+        independent samples, sleeves when off), so a folder written before they existed resumes: it
+        renders the same samples."""
         d = asdict(self)
         d["image_size"] = list(self.image_size) if self.image_size else None
         for key in ("target", "spread"):
@@ -117,6 +119,8 @@ class SynthConfig:
             del d["style"]
         if self.sequence_frames == 0:
             del d["sequence_frames"], d["fps"]
+        if self.sleeve_probability == 0:
+            del d["sleeve_probability"]
         return d
 
 

@@ -7,6 +7,7 @@ display gamma); images are uint8 (H, W, 3) RGB.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -310,6 +311,86 @@ def dress_hand(verts: np.ndarray, faces: np.ndarray, rest_vertices: np.ndarray, 
     coords = rest * (np.array([-1.0, 1.0, 1.0]) if side == "left" else 1.0)
     return [MeshObject(verts, faces, skin, HAND_ID, object_coords=rest_vertices),
             MeshObject(arm, forearm_faces(arm_faces, side), skin, ARM_ID, object_coords=coords)]
+
+
+#: Where a sleeve's cuff ends (``handmvnet synth --sleeves P``): the first forearm section it covers
+#: (:data:`~handmvnet.synth.anatomy.FOREARM_SECTIONS`: 3, 5, 8 or 12 cm behind the wrist joint), the
+#: ones nearest the wrist most often.
+SLEEVE_CUFFS = (1, 2, 3, 4)
+SLEEVE_CUFF_WEIGHTS = (0.35, 0.3, 0.2, 0.15)
+#: Fabric colours (display RGB): black, navy, charcoal, mid grey, light grey, white, denim, olive,
+#: maroon, camel, red, forest green, sky blue.
+FABRIC_COLORS = np.array([
+    [0.08, 0.08, 0.09], [0.10, 0.13, 0.25], [0.22, 0.22, 0.24], [0.45, 0.45, 0.46], [0.70, 0.70, 0.70],
+    [0.90, 0.90, 0.88], [0.27, 0.36, 0.52], [0.33, 0.35, 0.20], [0.40, 0.10, 0.13], [0.69, 0.56, 0.40],
+    [0.70, 0.13, 0.13], [0.13, 0.30, 0.18], [0.52, 0.66, 0.80],
+])  # fmt: skip
+
+
+@dataclass
+class Sleeve:
+    """A sleeve over the forearm from section ``cuff`` on, ``offset`` metres outside the skin (cloth
+    thickness and looseness, at template scale), in fabric ``material``."""
+
+    cuff: int
+    offset: float
+    material: Material
+
+
+def sample_sleeve(rng: np.random.Generator, probability: float) -> Sleeve | None:
+    """A sleeve with ``probability``, else None (a bare forearm); nothing is drawn from ``rng`` when the
+    probability is 0, so renders without sleeves are those of a version without them."""
+    if probability <= 0 or rng.random() >= probability:
+        return None
+    cuff = int(rng.choice(SLEEVE_CUFFS, p=SLEEVE_CUFF_WEIGHTS))
+    base = np.clip(FABRIC_COLORS[rng.integers(len(FABRIC_COLORS))] * rng.uniform(0.85, 1.15, 3), 0, 1)
+    weave = np.clip(base * rng.uniform(0.75, 1.0), 0, 1)
+    pattern = str(rng.choice(["mottled", "plain", "stripes"], p=[0.6, 0.25, 0.15]))
+    material = Material(color=tuple(linear(base)), color2=tuple(linear(weave)), pattern=pattern,
+                        tex_scale=float(rng.uniform(60, 300)), tex_strength=float(rng.uniform(0.05, 0.25)),
+                        specular=float(rng.uniform(0.0, 0.06)), shininess=float(rng.uniform(3, 10)),
+                        specular_variation=0.2, wrap=float(rng.uniform(0.1, 0.3)),
+                        seed=tuple(rng.uniform(0, 100, 3)))
+    return Sleeve(cuff, float(rng.uniform(0.003, 0.008)), material)
+
+
+def sleeve_mesh(arm: MeshObject, sleeve: Sleeve, scale: float = 1.0, floor: float | None = None
+                ) -> MeshObject:
+    """The sleeve over a forearm mesh from :func:`dress_hand` (posed, perhaps laid on a table): the arm's
+    sections from ``sleeve.cuff`` on, pushed ``sleeve.offset · scale`` outwards, closed at the cuff by a
+    ring down to the skin and at the far end; no lower than ``floor`` (a table's height) where given."""
+    from .anatomy import FOREARM_RING
+    from .renderer import ARM_ID
+
+    ring = FOREARM_RING
+    rings = arm.vertices[:-1].reshape(-1, ring, 3)
+    coords = np.asarray(arm.object_coords, np.float64)[:-1].reshape(-1, ring, 3)
+    c = rings.mean(1, keepdims=True)
+    d = rings - c
+    radius = np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    grown = c + d * (1.0 + sleeve.offset * scale / radius)
+    outer = grown[sleeve.cuff:]
+    n = len(outer)
+    verts = np.concatenate([outer.reshape(-1, 3), arm.vertices[-1:], rings[sleeve.cuff]])  # tube, cap, cuff
+    uv = np.concatenate([coords[sleeve.cuff:].reshape(-1, 3), arm.object_coords[-1:], coords[sleeve.cuff]])
+    if floor is not None:
+        verts[:, 2] = np.maximum(verts[:, 2], floor + 0.0005)
+    cap, inner = n * ring, n * ring + 1
+    faces = []
+    for k in range(ring):
+        k1 = (k + 1) % ring
+        for s in range(n - 1):
+            a, b = s * ring + k, s * ring + k1
+            faces += [(a, b, b + ring), (a, b + ring, a + ring)]
+        last = (n - 1) * ring
+        faces.append((last + k, last + k1, cap))
+        faces += [(inner + k, inner + k1, k1), (inner + k, k1, k)]  # the cuff's edge, down to the skin
+    faces = np.array(faces, np.int64)
+    # outward winding: the first tube face's normal points away from the arm's axis
+    v0, v1, v2 = verts[faces[0]]
+    if np.cross(v1 - v0, v2 - v0) @ (v0 - c[sleeve.cuff, 0]) < 0:
+        faces = faces[:, ::-1].copy()
+    return MeshObject(verts, faces, sleeve.material, ARM_ID, object_coords=uv)
 
 
 def forearm_spheres(arm: MeshObject) -> np.ndarray:

@@ -229,6 +229,7 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
     if realistic:
         bend = S.choose_forearm_bend(rng, rot0, _hand_at(gen, {"trajectory": traj}, traj.start)[1][0],
                                      rig.camera_centres(), cfg.side)
+    sleeve = S.sample_sleeve(rng, cfg.sleeve_probability) if realistic else None
     # the support surface sits under the lowest point the hand reaches during the sequence
     lowest = float(_hand_at(gen, {"trajectory": traj}, np.linspace(traj.start, traj.start + duration, 9)
                             )[0][..., 2].min())
@@ -246,7 +247,7 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
     if len(cache) >= 2:  # frames arrive roughly in order: keep the current and the previous sequence
         cache.pop(next(iter(cache)))
     cache[s] = {"rig": rig, "trajectory": traj, "lighting": lighting, "skin": skin, "table": table,
-                "bend": bend, "backgrounds": backgrounds, "gains": gains}
+                "bend": bend, "sleeve": sleeve, "backgrounds": backgrounds, "gains": gains}
     return cache[s]
 
 
@@ -265,7 +266,7 @@ def make_frame(gen: Any, index: int) -> Any:
     if cfg.style == "realistic":
         objects, _ = compose_scene(gen, rng, seq["rig"], verts, joints, rotation, palm,
                                    lighting=seq["lighting"], skin=seq["skin"], bend=seq["bend"],
-                                   table=seq["table"] or False, occluders=False)
+                                   table=seq["table"] or False, occluders=False, sleeve=seq["sleeve"])
     else:
         objects, _ = classic.compose_scene(gen, rng, seq["rig"], verts, joints, palm,
                                            lighting=seq["lighting"], skin=seq["skin"],
