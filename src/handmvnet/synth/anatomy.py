@@ -25,7 +25,8 @@ from ..skeleton import FINGERS
 #: At the wrist the tube has the template's own wrist section (54 × 35 mm, about an adult wrist's breadth
 #: and depth), widening to about 71 × 51 mm at mid-forearm and 81 × 63 mm at the elbow, adult averages.
 #: (A tube 20 % thinner, narrower than the hand it holds, gave the renders a mannequin's neck at the
-#: wrist; MediaPipe found 80.5 % of the free-hand views with it, 86 % with this arm.)
+#: wrist; over four 64-sample sets of free hands MediaPipe found 80.8 % of the views with it, 83.9 % with
+#: this arm: docs/native_format.md.)
 #: Past the elbow (≈ 0.27 m) the arm goes on, straight, to 0.5 m, so that it leaves the frame in nearly
 #: every view as a real arm does instead of ending in mid-air (measured with the realism meter: MediaPipe
 #: found 77.7 % of the views with the arm cut at the elbow, 80.1 % with it leaving the frame).
