@@ -80,6 +80,43 @@ def test_missing_model_named_before_mediapipe_loads(tmp_path, monkeypatch, capsy
     assert len(err) == 1 and "no MediaPipe hand model" in err[0]
 
 
+def test_native_info_lines_are_dropped_and_the_rest_kept(capfd):
+    import os
+
+    from handmvnet.detectors.mediapipe_hands import native_info_filtered
+
+    print("before", file=sys.stderr)
+    with native_info_filtered():
+        os.write(2, b"INFO: [environment.cc:36] Creating LiteRT environment\n")
+        os.write(2, b"W0000 00:00 a real warning\nINFO: Created TensorFlow Lite XNNPACK delegate\n")
+    print("after", file=sys.stderr)
+    err = capfd.readouterr().err.splitlines()
+    assert err == ["before", "W0000 00:00 a real warning", "after"]
+
+
+def test_native_info_filter_restores_stderr_when_the_block_raises(capfd):
+    import os
+
+    from handmvnet.detectors.mediapipe_hands import native_info_filtered
+
+    with pytest.raises(RuntimeError, match="load failed"):
+        with native_info_filtered():
+            os.write(2, b"E0000 model: bad magic\n")
+            raise RuntimeError("load failed")
+    os.write(2, b"still stderr\n")
+    assert capfd.readouterr().err.splitlines() == ["E0000 model: bad magic", "still stderr"]
+
+
+@needs_real
+def test_building_and_closing_the_detector_prints_no_native_info(capfd):
+    from handmvnet.detectors import build_detector
+
+    with build_detector("mediapipe") as det:
+        det.detect(np.zeros((120, 160, 3), np.uint8))
+    err = capfd.readouterr().err
+    assert "INFO: " not in err, err
+
+
 @needs_real
 def test_detects_rendered_hands_with_their_real_side(renders):
     from handmvnet.data.registry import build_dataset

@@ -28,8 +28,11 @@ What MediaPipe gives and how it is turned into a :class:`HandDetection`:
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Sequence
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +60,40 @@ def import_mediapipe():
         raise ExtraMissingError("the MediaPipe detector needs the 'mediapipe' extra: pip install "
                                 f"'handmvnet[mediapipe]' ({e})") from None
     return mp
+
+
+@contextlib.contextmanager
+def native_info_filtered() -> Iterator[None]:
+    """Drop the ``INFO:`` lines that native code writes to the process's stderr inside the block.
+
+    MediaPipe >= 1.5 loads its models through LiteRT, which prints a dozen ``INFO:`` lines per detector
+    straight to file descriptor 2 (no environment variable turns them off, unlike glog's). The block's
+    stderr goes to a temporary file; afterwards every other line (warnings, errors) is written back.
+    """
+    fd = 2  # native code writes to the descriptor, whatever Python's sys.stderr is
+    _flush_stderr()
+    try:
+        saved = os.dup(fd)
+    except OSError:  # no descriptor 2 (a detached process): nothing to filter
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            yield
+        finally:
+            _flush_stderr()
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            kept = [ln for ln in tmp.read().splitlines(keepends=True) if not ln.startswith(b"INFO: ")]
+            if kept:
+                os.write(fd, b"".join(kept))
+
+
+def _flush_stderr() -> None:
+    if sys.stderr is not None:
+        sys.stderr.flush()
 
 
 class MediaPipeHandDetector(HandDetector):
@@ -105,7 +142,8 @@ class MediaPipeHandDetector(HandDetector):
             min_hand_presence_confidence=float(min_presence_confidence),
             min_tracking_confidence=float(min_tracking_confidence))
         try:
-            self._landmarker = vision.HandLandmarker.create_from_options(options)
+            with native_info_filtered():
+                self._landmarker = vision.HandLandmarker.create_from_options(options)
         except (RuntimeError, ValueError) as e:
             first = (str(e).strip().splitlines() or ["unknown error"])[0]
             raise ModelMissingError(f"MediaPipe cannot load this hand model ({first})", self.model_path) \
@@ -115,7 +153,8 @@ class MediaPipeHandDetector(HandDetector):
         lm = getattr(self, "_landmarker", None)
         if lm is not None:
             self._landmarker = None
-            lm.close()
+            with native_info_filtered():
+                lm.close()
 
     def __del__(self) -> None:  # MediaPipe's own finaliser fails at interpreter exit; close earlier
         try:
