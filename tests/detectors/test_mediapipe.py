@@ -107,6 +107,29 @@ def test_native_info_filter_restores_stderr_when_the_block_raises(capfd):
     assert capfd.readouterr().err.splitlines() == ["E0000 model: bad magic", "still stderr"]
 
 
+def test_native_info_filter_from_several_threads_leaves_stderr_as_it_was(capfd):
+    import os
+    import threading
+    import time
+
+    from handmvnet.detectors.mediapipe_hands import native_info_filtered
+
+    def load(k: int) -> None:
+        with native_info_filtered():
+            os.write(2, f"INFO: loading {k}\n".encode())
+            time.sleep(0.02)  # overlap the threads' blocks
+            os.write(2, f"E0000 thread {k} warning\n".encode())
+
+    threads = [threading.Thread(target=load, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    os.write(2, b"after\n")
+    err = capfd.readouterr().err.splitlines()
+    assert sorted(err[:-1]) == [f"E0000 thread {k} warning" for k in range(4)] and err[-1] == "after"
+
+
 @needs_real
 def test_building_and_closing_the_detector_prints_no_native_info(capfd):
     from handmvnet.detectors import build_detector

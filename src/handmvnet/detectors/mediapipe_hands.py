@@ -32,6 +32,7 @@ import contextlib
 import os
 import sys
 import tempfile
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -62,6 +63,9 @@ def import_mediapipe():
     return mp
 
 
+_STDERR_LOCK = threading.RLock()  # one redirection of descriptor 2 at a time (threads would tangle them)
+
+
 @contextlib.contextmanager
 def native_info_filtered() -> Iterator[None]:
     """Drop the ``INFO:`` lines that native code writes to the process's stderr inside the block.
@@ -70,7 +74,11 @@ def native_info_filtered() -> Iterator[None]:
     straight to file descriptor 2 (no environment variable turns them off, unlike glog's). The block's
     stderr goes to a temporary file; afterwards every other line (warnings, errors) is written back.
     """
-    fd = 2  # native code writes to the descriptor, whatever Python's sys.stderr is
+    with _STDERR_LOCK:
+        yield from _filtered(2)  # native code writes to the descriptor, whatever Python's sys.stderr is
+
+
+def _filtered(fd: int) -> Iterator[None]:
     _flush_stderr()
     try:
         saved = os.dup(fd)
