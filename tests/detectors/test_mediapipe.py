@@ -130,6 +130,27 @@ def test_native_info_filter_from_several_threads_leaves_stderr_as_it_was(capfd):
     assert sorted(err[:-1]) == [f"E0000 thread {k} warning" for k in range(4)] and err[-1] == "after"
 
 
+def test_native_info_filter_nests_in_one_thread(capfd):
+    """A detector's __del__ may close it (a filtered block) while the same thread builds another."""
+    import os
+    import threading
+
+    from handmvnet.detectors.mediapipe_hands import native_info_filtered
+
+    def nested() -> None:
+        with native_info_filtered():
+            os.write(2, b"INFO: outer\nE0000 outer\n")
+            with native_info_filtered():
+                os.write(2, b"INFO: inner\nE0000 inner\n")
+
+    t = threading.Thread(target=nested, daemon=True)  # a deadlock fails the test instead of hanging it
+    t.start()
+    t.join(timeout=10)
+    assert not t.is_alive(), "nested filtered blocks deadlocked"
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err.splitlines() == ["E0000 outer", "E0000 inner", "after"]
+
+
 @needs_real
 def test_building_and_closing_the_detector_prints_no_native_info(capfd):
     from handmvnet.detectors import build_detector

@@ -63,7 +63,9 @@ def import_mediapipe():
     return mp
 
 
-_STDERR_LOCK = threading.RLock()  # one redirection of descriptor 2 at a time (threads would tangle them)
+#: One redirection of descriptor 2 at a time (threads would tangle them); re-entrant because a detector's
+#: ``__del__`` may close it, inside the block, while the same thread builds another.
+_STDERR_LOCK = threading.RLock()
 
 
 @contextlib.contextmanager
@@ -72,36 +74,29 @@ def native_info_filtered() -> Iterator[None]:
 
     MediaPipe >= 1.5 loads its models through LiteRT, which prints a dozen ``INFO:`` lines per detector
     straight to file descriptor 2 (no environment variable turns them off, unlike glog's). The block's
-    stderr goes to a temporary file; afterwards every other line (warnings, errors) is written back.
+    descriptor 2, whatever Python's ``sys.stderr`` is, goes to a temporary file; afterwards every other
+    line (warnings, errors) is written back.
     """
-    with _STDERR_LOCK:
-        yield from _filtered(2)  # native code writes to the descriptor, whatever Python's sys.stderr is
-
-
-def _filtered(fd: int) -> Iterator[None]:
-    _flush_stderr()
-    try:
-        saved = os.dup(fd)
-    except OSError:  # no descriptor 2 (a detached process): nothing to filter
-        yield
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), fd)
+    with _STDERR_LOCK, tempfile.TemporaryFile() as tmp:
+        if sys.stderr is not None:
+            sys.stderr.flush()
+        try:
+            saved = os.dup(2)
+        except OSError:  # no descriptor 2 (a detached process): nothing to filter
+            yield
+            return
+        os.dup2(tmp.fileno(), 2)
         try:
             yield
         finally:
-            _flush_stderr()
-            os.dup2(saved, fd)
+            if sys.stderr is not None:
+                sys.stderr.flush()
+            os.dup2(saved, 2)
             os.close(saved)
             tmp.seek(0)
             kept = [ln for ln in tmp.read().splitlines(keepends=True) if not ln.startswith(b"INFO: ")]
             if kept:
-                os.write(fd, b"".join(kept))
-
-
-def _flush_stderr() -> None:
-    if sys.stderr is not None:
-        sys.stderr.flush()
+                os.write(2, b"".join(kept))
 
 
 class MediaPipeHandDetector(HandDetector):

@@ -127,20 +127,28 @@ def forearm_rest() -> tuple[np.ndarray, np.ndarray]:
     for x, rz, ry in FOREARM_SECTIONS:
         verts.append(np.stack([np.full(ring, x), -0.001 + ry * np.sin(ang), rz * np.cos(ang)], 1))
     verts = np.concatenate(verts + [np.array([[FOREARM_SECTIONS[-1, 0], -0.001, 0.0]])])
-    faces = []
-    for s in range(len(FOREARM_SECTIONS) - 1):
-        for k in range(ring):
-            a, b = s * ring + k, s * ring + (k + 1) % ring
-            c, d = a + ring, b + ring
-            faces += [(a, b, d), (a, d, c)]
-    cap, last = len(verts) - 1, (len(FOREARM_SECTIONS) - 1) * ring
-    faces += [(last + k, last + (k + 1) % ring, cap) for k in range(ring)]
-    faces = np.array(faces, np.int64)
-    # orient outwards: the normal of the first face must point away from the axis
+    faces = tube_faces(len(FOREARM_SECTIONS), ring)
+    return verts, wound_outwards(verts, faces, np.array([verts[0, 0], -0.001, 0.0]))
+
+
+def tube_faces(sections: int, ring: int) -> np.ndarray:
+    """Faces (F, 3) of a tube whose vertices are ``sections`` rings of ``ring`` points (ring after ring),
+    closed after the last ring by a cap vertex at index ``sections · ring``; one winding for all faces
+    (:func:`wound_outwards` turns them outwards)."""
+    start = np.arange(sections - 1)[:, None] * ring
+    k = np.arange(ring)[None, :]
+    a, b = (start + k).ravel(), (start + (k + 1) % ring).ravel()
+    quads = np.stack([a, b, b + ring, a, b + ring, a + ring], 1).reshape(-1, 3)
+    last = (sections - 1) * ring
+    cap = np.stack([last + k[0], last + (k[0] + 1) % ring, np.full(ring, sections * ring)], 1)
+    return np.concatenate([quads, cap]).astype(np.int64)
+
+
+def wound_outwards(verts: np.ndarray, faces: np.ndarray, axis_point: np.ndarray) -> np.ndarray:
+    """``faces``, all flipped when the first one's normal points towards ``axis_point`` (3,), a point on
+    the axis of the tube that face belongs to."""
     v0, v1, v2 = verts[faces[0]]
-    if np.cross(v1 - v0, v2 - v0) @ (v0 - np.array([v0[0], -0.001, 0.0])) < 0:
-        faces = faces[:, ::-1].copy()
-    return verts, faces
+    return faces[:, ::-1].copy() if np.cross(v1 - v0, v2 - v0) @ (v0 - axis_point) < 0 else faces
 
 
 def wrist_bend(flexion: float, deviation: float) -> np.ndarray:

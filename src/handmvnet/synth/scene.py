@@ -359,7 +359,7 @@ def sleeve_mesh(arm: MeshObject, sleeve: Sleeve, scale: float = 1.0, floor: floa
     """The sleeve over a forearm mesh from :func:`dress_hand` (posed, perhaps laid on a table): the arm's
     sections from ``sleeve.cuff`` on, pushed ``sleeve.offset · scale`` outwards, closed at the cuff by a
     ring down to the skin and at the far end; no lower than ``floor`` (a table's height) where given."""
-    from .anatomy import FOREARM_RING
+    from .anatomy import FOREARM_RING, tube_faces, wound_outwards
     from .renderer import ARM_ID
 
     ring = FOREARM_RING
@@ -375,22 +375,12 @@ def sleeve_mesh(arm: MeshObject, sleeve: Sleeve, scale: float = 1.0, floor: floa
     uv = np.concatenate([coords[sleeve.cuff:].reshape(-1, 3), arm.object_coords[-1:], coords[sleeve.cuff]])
     if floor is not None:
         verts[:, 2] = np.maximum(verts[:, 2], floor + 0.0005)
-    cap, inner = n * ring, n * ring + 1
-    faces = []
-    for k in range(ring):
-        k1 = (k + 1) % ring
-        for s in range(n - 1):
-            a, b = s * ring + k, s * ring + k1
-            faces += [(a, b, b + ring), (a, b + ring, a + ring)]
-        last = (n - 1) * ring
-        faces.append((last + k, last + k1, cap))
-        faces += [(inner + k, inner + k1, k1), (inner + k, k1, k)]  # the cuff's edge, down to the skin
-    faces = np.array(faces, np.int64)
-    # outward winding: the first tube face's normal points away from the arm's axis
-    v0, v1, v2 = verts[faces[0]]
-    if np.cross(v1 - v0, v2 - v0) @ (v0 - c[sleeve.cuff, 0]) < 0:
-        faces = faces[:, ::-1].copy()
-    return MeshObject(verts, faces, sleeve.material, ARM_ID, object_coords=uv)
+    k = np.arange(ring)
+    inner, k1 = n * ring + 1 + k, (k + 1) % ring  # the skin-side ring of the cuff, after the cap vertex
+    cuff = np.stack([inner, inner[k1], k1, inner, k1, k], 1).reshape(-1, 3)  # the cuff's edge to the skin
+    faces = np.concatenate([tube_faces(n, ring), cuff])
+    return MeshObject(verts, wound_outwards(verts, faces, c[sleeve.cuff, 0]), sleeve.material, ARM_ID,
+                      object_coords=uv)
 
 
 def forearm_spheres(arm: MeshObject) -> np.ndarray:
