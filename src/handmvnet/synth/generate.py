@@ -399,11 +399,11 @@ class SampleGenerator:
                     color = np.where(out.ids[..., None] > 0, out.color, S.tint(bg, lighting))
                     wb, target = (S.white_balance(rng, lighting),
                                   S.metering_target(rng)) if gains is None else gains[v]
-                    gain = wb * S.auto_exposure(color, target)
+                    img = S.apply_camera(rng, _antialias(color, out.ids), wb * S.auto_exposure(color, target))
                 else:
                     color = np.where(out.ids[..., None] > 0, out.color, bg)
                     gain = None if gains is None else gains[v]  # None: apply_sensor draws it
-                img = S.apply_sensor(rng, _antialias(color, out.ids), gain)
+                    img = S.apply_sensor(rng, _antialias(color, out.ids), gain)
                 images.append(self._encode(rng, img))
                 masks.append(out.ids == HAND_ID)
                 depths.append(out.depth)

@@ -553,10 +553,9 @@ def auto_exposure(image: np.ndarray, target: float) -> float:
 
 
 def apply_sensor(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
-    """Camera effects on an (H, W, 3) uint8 image: exposure and white balance (``gain`` (3,) from
-    :func:`white_balance` × :func:`auto_exposure`; ×0.75–1.25 with ±8 % per channel when None),
-    optical blur (sometimes motion blur), sensor noise (stronger in
-    bright pixels, like shot noise). Returns uint8.
+    """Classic style: camera effects on an (H, W, 3) uint8 image: exposure and white balance (``gain``
+    (3,); ×0.75–1.25 with ±8 % per channel when None), optical blur (sometimes motion blur), sensor noise
+    (stronger in bright pixels, like shot noise). Returns uint8.
 
     Works in uint8 / int16 with OpenCV (saturating) arithmetic: it runs on every view.
     """
@@ -567,21 +566,59 @@ def apply_sensor(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray |
     if r < 0.35:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.4, 1.4))
     elif r < 0.5:
-        length = int(rng.integers(3, 8))
-        kernel = np.zeros((length, length), np.float32)
-        kernel[length // 2, :] = 1.0 / length
-        rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), float(rng.uniform(0, 180)), 1.0)
-        kernel = cv2.warpAffine(kernel, rot, (length, length))
-        img = cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))
-    sigma = float(rng.uniform(0.0, 8.0))  # grey levels
+        img = _motion_blur(rng, img)
+    return _add_noise(rng, img, float(rng.uniform(0.0, 8.0)))
+
+
+#: Realistic style: σ range (px) of the blur every camera image has: lens, optical low-pass filter and
+#: demosaicing (a rasterised view is sharper than any camera's).
+CAMERA_PSF = (0.5, 0.9)
+#: Realistic style: σ range (px) of an image out of focus (in place of :data:`CAMERA_PSF`).
+DEFOCUS = (0.9, 1.6)
+#: Realistic style: range of the sensor noise's σ (grey levels at level 200), drawn log-uniformly:
+#: from a lit studio (0.5) to a dim room at high gain (8); the median, 2, is a lit indoor capture.
+NOISE_SIGMA = (0.5, 8.0)
+
+
+def apply_camera(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Realistic style: what a camera does to an (H, W, 3) uint8 rendering. Exposure and white balance
+    (``gain`` (3,), from :func:`white_balance` × :func:`auto_exposure`); the camera's point spread
+    (:data:`CAMERA_PSF`, always; :data:`DEFOCUS` in 35 % of the views instead; a motion blur on top in
+    15 %); sensor noise with σ log-uniform in :data:`NOISE_SIGMA`, stronger in bright pixels. Returns
+    uint8.
+
+    A real image is never as sharp as the rasteriser's: skin texture, creases and silhouettes come out
+    with pixel-level contrast no lens delivers, and MediaPipe found fewer hands in the unblurred views.
+    """
+    img = cv2.multiply(image, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
+    r = rng.random()
+    img = cv2.GaussianBlur(img, (0, 0), rng.uniform(*(DEFOCUS if r < 0.35 else CAMERA_PSF)))
+    if 0.35 <= r < 0.5:
+        img = _motion_blur(rng, img)
+    lo, hi = NOISE_SIGMA
+    return _add_noise(rng, img, lo * (hi / lo) ** float(rng.random()))
+
+
+def _motion_blur(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """A linear motion blur of 3–7 px in a random direction."""
+    length = int(rng.integers(3, 8))
+    kernel = np.zeros((length, length), np.float32)
+    kernel[length // 2, :] = 1.0 / length
+    rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+    kernel = cv2.warpAffine(kernel, rot, (length, length))
+    return cv2.filter2D(img, -1, kernel / max(float(kernel.sum()), 1e-6))
+
+
+def _add_noise(rng: np.random.Generator, img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian noise of std ``sigma`` grey levels at level 200, scaling with the level (shot noise)."""
     offset = rng.integers(0, 2**31 - 1, 3)
-    if sigma > 0.5:
-        noise = _noise_field(img.shape, offset)  # int16, std NOISE_STD
-        level = cv2.add(img, (64.0, 64.0, 64.0, 0.0), dtype=cv2.CV_16S)
-        # std sigma at level 200 (brighter pixels are noisier, like shot noise)
-        noise = cv2.multiply(noise, level, scale=sigma / (NOISE_STD * 200.0), dtype=cv2.CV_16S)
-        img = cv2.add(img, noise, dtype=cv2.CV_8U)  # saturating
-    return img
+    if sigma <= 0.5:
+        return img
+    noise = _noise_field(img.shape, offset)  # int16, std NOISE_STD
+    level = cv2.add(img, (64.0, 64.0, 64.0, 0.0), dtype=cv2.CV_16S)
+    # std sigma at level 200 (brighter pixels are noisier, like shot noise)
+    noise = cv2.multiply(noise, level, scale=sigma / (NOISE_STD * 200.0), dtype=cv2.CV_16S)
+    return cv2.add(img, noise, dtype=cv2.CV_8U)  # saturating
 
 
 def jpeg_quality(rng: np.random.Generator) -> int:
