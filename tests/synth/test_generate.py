@@ -340,3 +340,30 @@ def test_synth_bad_outputs_and_placements(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["synth", "--out", str(tmp_path / "r"), "--samples", "1", "--target", "0,0"])
     assert e.value.code == 2 and "expected X,Y,Z in metres" in capsys.readouterr().err
+
+
+def test_joint_visibility_rule():
+    from handmvnet.synth.generate import joint_visibility
+    from handmvnet.synth.renderer import HAND_ID, OCCLUDER_ID
+
+    h, w = 20, 30
+    ids = np.zeros((h, w), np.uint8)
+    depth = np.full((h, w), np.inf, np.float32)
+    ids[:, :10], depth[:, :10] = HAND_ID, 0.50  # hand surface at 0.5 m on the left third
+    ids[:, 20:], depth[:, 20:] = OCCLUDER_ID, 0.40  # an object in front on the right third
+    ids[0:3, 25:], depth[0:3, 25:] = HAND_ID, 0.50  # hand pixels at the top right corner
+    tol = np.full(21, 0.015)
+    uv = np.full((21, 2), 15.0)
+    z = np.full(21, 0.51)
+    uv[0], z[0] = (5.0, 10.0), 0.51  # on the hand, 1 cm behind its surface: visible
+    uv[1], z[1] = (5.0, 10.0), 0.60  # on the hand pixels but 10 cm behind them (far side): hidden
+    uv[2], z[2] = (24.0, 10.0), 0.50  # behind the object: hidden
+    uv[3], z[3] = (10.4, 10.0), 0.51  # rounds to column 10, its window reaches the hand at column 9
+    uv[4], z[4] = (11.6, 10.0), 0.51  # rounds to 12: the window (11–13) misses the hand
+    uv[5], z[5] = (29.4, 0.0), 0.50  # the top right corner: the window is cut at the border
+    uv[6], z[6] = (-3.0, 10.0), 0.51  # outside the image
+    uv[7], z[7] = (5.0, 10.0), 0.01  # nearer than the camera's near limit
+    uv[8], z[8] = (9.5, 5.0), 0.51  # a half pixel rounds to even (10): still next to column 9
+    vis = joint_visibility(uv, z, ids, depth, tol)
+    assert vis[:9].tolist() == [True, False, False, True, False, True, False, False, True]
+    assert not vis[9:].any()  # the middle of the image: background

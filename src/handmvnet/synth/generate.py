@@ -172,16 +172,16 @@ def joint_visibility(joints_2d: np.ndarray, joint_depth: np.ndarray, ids: np.nda
     ``depth`` (H, W) metres of the rendered view; ``tolerance`` (J,) metres.
     """
     h, w = ids.shape
-    vis = np.zeros(len(joints_2d), bool)
-    inside = crops.inside(np.asarray(joints_2d, np.float64), (w, h))
-    for j, ((u, v), z) in enumerate(zip(joints_2d, joint_depth)):
-        if not (z > near and inside[j]):
-            continue
-        i0, j0 = int(round(v)), int(round(u))
-        win = (slice(max(i0 - 1, 0), i0 + 2), slice(max(j0 - 1, 0), j0 + 2))
-        hand = (ids[win] == HAND_ID) & (depth[win] >= z - tolerance[j])
-        vis[j] = bool(hand.any())
-    return vis
+    uv = np.asarray(joints_2d, np.float64)
+    z = np.asarray(joint_depth, np.float64)
+    inside = crops.inside(uv, (w, h)) & (z > near)
+    # the 3×3 window around each joint's pixel (rounded half to even, as Python's round), cut at the border
+    step = np.array([-1, 0, 1])
+    rows = np.clip(np.round(uv[:, 1]).astype(np.int64)[:, None, None] + step[None, :, None], 0, h - 1)
+    cols = np.clip(np.round(uv[:, 0]).astype(np.int64)[:, None, None] + step[None, None, :], 0, w - 1)
+    limit = (z - np.broadcast_to(np.asarray(tolerance, np.float64), z.shape))[:, None, None]
+    hand = (ids[rows, cols] == HAND_ID) & (depth[rows, cols] >= limit)  # (J, 3, 3)
+    return inside & hand.any((1, 2))
 
 
 def _antialias(color: np.ndarray, ids: np.ndarray) -> np.ndarray:

@@ -376,9 +376,10 @@ class DistortionWarp:
         w, h = size
         K = np.asarray(K, dtype=np.float64)
         norm = _undistorted_rays(K, np.asarray(dist, np.float64).reshape(-1), w, h, grid)
-        # pinhole pixels of the rays with K's focal lengths, before choosing the principal point
-        px = K[0, 0] * norm[..., 0] + K[0, 1] * norm[..., 1]
-        py = K[1, 1] * norm[..., 1]
+        # pinhole pixels of the rays with K's focal lengths, before choosing the principal point (float32,
+        # as the maps are: 3e-5 px at 1000 px)
+        px = float(K[0, 0]) * norm[..., 0] + float(K[0, 1]) * norm[..., 1]
+        py = float(K[1, 1]) * norm[..., 1]
         pad = 2.0
         extra_x, extra_y = (max_scale - 1) / 2 * w, (max_scale - 1) / 2 * h  # allowed growth per side
         lo_x = max(px.min() - pad, -K[0, 2] - extra_x)
@@ -389,8 +390,8 @@ class DistortionWarp:
         self.render_K[0, 2] = -np.floor(lo_x)
         self.render_K[1, 2] = -np.floor(lo_y)
         self.render_size = (int(np.ceil(hi_x) - np.floor(lo_x)) + 1, int(np.ceil(hi_y) - np.floor(lo_y)) + 1)
-        self.map_x = (px + self.render_K[0, 2]).astype(np.float32)
-        self.map_y = (py + self.render_K[1, 2]).astype(np.float32)
+        self.map_x = px + np.float32(self.render_K[0, 2])
+        self.map_y = py + np.float32(self.render_K[1, 2])
 
     def apply(self, out: RenderOutput) -> RenderOutput:
         """Warp a :class:`RenderOutput` rendered with ``render_K`` / ``render_size`` into the output image."""
@@ -402,7 +403,7 @@ class DistortionWarp:
 
 
 def _undistorted_rays(K: np.ndarray, dist: np.ndarray, w: int, h: int, grid: int) -> np.ndarray:
-    """Undistorted normalized rays (H, W, 2) of every pixel centre of a W×H distorted image.
+    """Undistorted normalized rays (H, W, 2) float32 of every pixel centre of a W×H distorted image.
 
     The iterative undistortion runs on a ``grid``-pixel lattice (the map is smooth: bilinear
     interpolation on a 4-px lattice is off by < 0.01 px for ordinary lenses) and is interpolated
@@ -414,15 +415,17 @@ def _undistorted_rays(K: np.ndarray, dist: np.ndarray, w: int, h: int, grid: int
     pix = np.stack([uu.ravel(), vv.ravel()], -1)[:, None, :]
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
     coarse = cv2.undistortPointsIter(pix, K, dist, None, None, criteria).reshape(len(gy), len(gx), 2)
-    # separable bilinear interpolation: rows first (H, gw, 2), then columns (H, W, 2)
+    coarse = coarse.astype(np.float32)
+    # separable bilinear interpolation in float32: rows first (H, gw, 2), then columns (H, W, 2)
     fy = np.arange(h, dtype=np.float64) / grid
     iy = np.minimum(fy.astype(np.int64), len(gy) - 2)
-    ay = (fy - iy)[:, None, None]
-    rows = (1 - ay) * coarse[iy] + ay * coarse[iy + 1]
+    ay = (fy - iy).astype(np.float32)[:, None, None]
+    rows = coarse[iy] + ay * (coarse[iy + 1] - coarse[iy])
     fx = np.arange(w, dtype=np.float64) / grid
     ix = np.minimum(fx.astype(np.int64), len(gx) - 2)
-    ax = (fx - ix)[None, :, None]
-    return (1 - ax) * rows[:, ix] + ax * rows[:, ix + 1]
+    ax = (fx - ix).astype(np.float32)[None, :, None]
+    left = rows[:, ix]
+    return left + ax * (rows[:, ix + 1] - left)
 
 
 def _has_distortion(dist: np.ndarray | None) -> bool:
