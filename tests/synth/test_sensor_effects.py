@@ -48,3 +48,27 @@ def test_realistic_sensor_noise_is_log_uniform_in_its_range():
     # log-uniform on [0.5, 8]: median 2 (σ ≤ 0.5 adds nothing; rounding to integers adds a little)
     assert 1.6 < np.median(sigmas) < 2.6
     assert (sigmas < 1.0).mean() > 0.15  # a quarter of the draws fall below 1: lit captures
+
+
+def test_a_camera_with_fixed_optics_keeps_its_focus():
+    """The frames of a sequence pass each camera's (point spread, noise) to apply_camera: its focus
+    then stays put from frame to frame, where drawing it per view changes it."""
+    fixed, drawn = [], []
+    for seed in range(40):
+        if 0.35 <= np.random.default_rng(seed).random() < 0.5:
+            continue  # apply_camera's first draw chose a motion blur for this view
+        fixed.append(spread(S.apply_camera(np.random.default_rng(seed), line_image(), GAIN, (1.2, 0.3))))
+        drawn.append(spread(S.apply_camera(np.random.default_rng(seed), line_image(), GAIN)))
+    fixed, drawn = np.array(fixed), np.array(drawn)
+    assert len(fixed) >= 25
+    np.testing.assert_allclose(fixed, np.broadcast_to(fixed[0], fixed.shape), atol=0.01)  # σ 0.3: no noise
+    assert np.ptp(drawn[:, 1]) > 20.0  # per-view draws: σ 0.5–1.6 px
+
+
+def test_sample_optics_draws_from_the_camera_ranges():
+    draws = np.array([S.sample_optics(np.random.default_rng(seed)) for seed in range(400)])
+    lo, hi = S.CAMERA_PSF[0], S.DEFOCUS[1]
+    assert (draws[:, 0] >= lo).all() and (draws[:, 0] <= hi).all()
+    assert 0.25 < (draws[:, 0] > S.CAMERA_PSF[1]).mean() < 0.45  # out of focus in about 35 %
+    assert (draws[:, 1] >= S.NOISE_SIGMA[0]).all() and (draws[:, 1] <= S.NOISE_SIGMA[1]).all()
+    assert 1.5 < np.median(draws[:, 1]) < 2.6

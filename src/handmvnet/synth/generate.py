@@ -374,7 +374,8 @@ class SampleGenerator:
         metres (the labels are mapped into the rig's world frame by :attr:`placement`); ``backgrounds``
         V images (H, W, 3) uint8 to put behind the scene (None: drawn from ``rng`` per view); ``gains``
         V fixed camera gains (None: drawn per view): realistic, (white-balance gains (3,), auto-exposure
-        target level); classic, exposure × white-balance gains (3,). The other sensor effects and the JPEG
+        target level, focus and noise level from :func:`~handmvnet.synth.scene.sample_optics`); classic,
+        exposure × white-balance gains (3,). The other sensor effects and the JPEG
         quality are drawn from ``rng``. In the realistic style the first lights cast shadows.
         """
         cfg = self.config
@@ -397,9 +398,10 @@ class SampleGenerator:
                 bg = backgrounds[v] if backgrounds is not None else self.background(rng, size)
                 if realistic:
                     color = np.where(out.ids[..., None] > 0, out.color, S.tint(bg, lighting))
-                    wb, target = (S.white_balance(rng, lighting),
-                                  S.metering_target(rng)) if gains is None else gains[v]
-                    img = S.apply_camera(rng, _antialias(color, out.ids), wb * S.auto_exposure(color, target))
+                    wb, target, optics = (S.white_balance(rng, lighting), S.metering_target(rng),
+                                          None) if gains is None else gains[v]
+                    img = S.apply_camera(rng, _antialias(color, out.ids), wb * S.auto_exposure(color, target),
+                                         optics)
                 else:
                     color = np.where(out.ids[..., None] > 0, out.color, bg)
                     gain = None if gains is None else gains[v]  # None: apply_sensor draws it

@@ -580,23 +580,34 @@ DEFOCUS = (0.9, 1.6)
 NOISE_SIGMA = (0.5, 8.0)
 
 
-def apply_camera(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray) -> np.ndarray:
+def apply_camera(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray,
+                 optics: tuple[float, float] | None = None) -> np.ndarray:
     """Realistic style: what a camera does to an (H, W, 3) uint8 rendering. Exposure and white balance
     (``gain`` (3,), from :func:`white_balance` × :func:`auto_exposure`); the camera's point spread
     (:data:`CAMERA_PSF`, always; :data:`DEFOCUS` in 35 % of the views instead; a motion blur on top in
     15 %); sensor noise with σ log-uniform in :data:`NOISE_SIGMA`, stronger in bright pixels. Returns
-    uint8.
+    uint8. ``optics`` (point spread σ px, noise σ) of a camera that keeps its focus and gain (the frames
+    of a sequence, :func:`sample_optics`); None: drawn for this view.
 
     A real image is never as sharp as the rasteriser's: skin texture, creases and silhouettes come out
     with pixel-level contrast no lens delivers, and MediaPipe found fewer hands in the unblurred views.
     """
     img = cv2.multiply(image, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
     r = rng.random()
-    img = cv2.GaussianBlur(img, (0, 0), rng.uniform(*(DEFOCUS if r < 0.35 else CAMERA_PSF)))
+    if optics is None:
+        spread = rng.uniform(*(DEFOCUS if r < 0.35 else CAMERA_PSF))
+    img = cv2.GaussianBlur(img, (0, 0), spread if optics is None else float(optics[0]))
     if 0.35 <= r < 0.5:
         img = _motion_blur(rng, img)
     lo, hi = NOISE_SIGMA
-    return _add_noise(rng, img, lo * (hi / lo) ** float(rng.random()))
+    return _add_noise(rng, img, lo * (hi / lo) ** float(rng.random()) if optics is None else float(optics[1]))
+
+
+def sample_optics(rng: np.random.Generator) -> tuple[float, float]:
+    """One camera's (point spread σ px, noise σ) as :func:`apply_camera` draws them per view."""
+    spread = rng.uniform(*(DEFOCUS if rng.random() < 0.35 else CAMERA_PSF))
+    lo, hi = NOISE_SIGMA
+    return float(spread), float(lo * (hi / lo) ** float(rng.random()))
 
 
 def _motion_blur(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:

@@ -240,8 +240,9 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
             table = (S.table_plane(rng, height, centre=centre0) if realistic
                      else classic.table_plane(rng, height))
     backgrounds = [gen.background(rng, (int(w), int(h))) for w, h in rig.image_size]
-    if realistic:  # (white balance, metering target) per camera
-        gains = [(S.white_balance(rng, lighting), S.metering_target(rng)) for _ in range(rig.num_views)]
+    if realistic:  # (white balance, metering target, focus and noise level) per camera
+        gains = [(S.white_balance(rng, lighting), S.metering_target(rng), S.sample_optics(rng))
+                 for _ in range(rig.num_views)]
     else:  # exposure × white balance per camera, as apply_sensor draws them
         gains = [rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3) for _ in range(rig.num_views)]
     if len(cache) >= 2:  # frames arrive roughly in order: keep the current and the previous sequence
