@@ -594,20 +594,26 @@ def apply_camera(rng: np.random.Generator, image: np.ndarray, gain: np.ndarray,
     """
     img = cv2.multiply(image, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
     r = rng.random()
-    if optics is None:
-        spread = rng.uniform(*(DEFOCUS if r < 0.35 else CAMERA_PSF))
-    img = cv2.GaussianBlur(img, (0, 0), spread if optics is None else float(optics[0]))
+    img = cv2.GaussianBlur(img, (0, 0), _focus(rng, r) if optics is None else float(optics[0]))
     if 0.35 <= r < 0.5:
         img = _motion_blur(rng, img)
-    lo, hi = NOISE_SIGMA
-    return _add_noise(rng, img, lo * (hi / lo) ** float(rng.random()) if optics is None else float(optics[1]))
+    return _add_noise(rng, img, _noise_level(rng) if optics is None else float(optics[1]))
 
 
 def sample_optics(rng: np.random.Generator) -> tuple[float, float]:
     """One camera's (point spread σ px, noise σ) as :func:`apply_camera` draws them per view."""
-    spread = rng.uniform(*(DEFOCUS if rng.random() < 0.35 else CAMERA_PSF))
+    return _focus(rng, rng.random()), _noise_level(rng)
+
+
+def _focus(rng: np.random.Generator, r: float) -> float:
+    """A point spread σ (px): out of focus when ``r`` (uniform in [0, 1)) < 0.35, else in focus."""
+    return float(rng.uniform(*(DEFOCUS if r < 0.35 else CAMERA_PSF)))
+
+
+def _noise_level(rng: np.random.Generator) -> float:
+    """A sensor noise σ, log-uniform in :data:`NOISE_SIGMA`."""
     lo, hi = NOISE_SIGMA
-    return float(spread), float(lo * (hi / lo) ** float(rng.random()))
+    return float(lo * (hi / lo) ** float(rng.random()))
 
 
 def _motion_blur(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
