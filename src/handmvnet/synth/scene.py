@@ -241,10 +241,11 @@ def table_plane(rng: np.random.Generator, height: float, half_size: float = 1.5,
 #: cloth are natural, greyish finishes (oiled oak or walnut, birch, unbleached linen): an orange stain
 #: of the chroma of skin under the hand made a fifth of the views a skin-on-skin picture (measured with
 #: the realism meter: MediaPipe found 50 % of those views, 80 % of the others). Grain lines are 1–2.5 cm
-#: apart, as on a plank (5–12 cm looked like sand dunes).
+#: apart, as on a plank (5–12 cm looked like sand dunes), and faint: 40 % (in linear light) of the
+#: contrast they first had, which read as corrugated board from a camera's distance.
 TABLE_KINDS = (
-    ((0.46, 0.37, 0.30), (0.35, 0.27, 0.21), "grain", (40.0, 100.0), (0.05, 0.25)),
-    ((0.72, 0.65, 0.56), (0.58, 0.51, 0.43), "grain", (40.0, 100.0), (0.05, 0.2)),
+    ((0.46, 0.37, 0.30), (0.419, 0.334, 0.268), "grain", (40.0, 100.0), (0.05, 0.25)),
+    ((0.72, 0.65, 0.56), (0.668, 0.598, 0.512), "grain", (40.0, 100.0), (0.05, 0.2)),
     ((0.86, 0.86, 0.84), (0.80, 0.80, 0.78), "mottled", (8.0, 30.0), (0.05, 0.3)),
     ((0.20, 0.21, 0.22), (0.16, 0.17, 0.18), "mottled", (10.0, 40.0), (0.0, 0.1)),
     ((0.55, 0.57, 0.58), (0.50, 0.52, 0.53), "plain", (5.0, 10.0), (0.1, 0.35)),
