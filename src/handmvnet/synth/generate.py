@@ -367,15 +367,16 @@ class SampleGenerator:
 
     def render_sample(self, rng: np.random.Generator, rig: SynthRig, objects: list, lighting: S.Lighting,
                       joints: np.ndarray, verts: np.ndarray, backgrounds: list[np.ndarray] | None = None,
-                      gains: list | None = None) -> GeneratedSample:
+                      camera_settings: list | None = None) -> GeneratedSample:
         """Render ``objects`` (the hand first) through every camera of ``rig`` and label the views.
 
         ``rig`` with its extrinsics from the scene frame, ``joints`` (21, 3) and ``verts`` (N, 3) scene
         metres (the labels are mapped into the rig's world frame by :attr:`placement`); ``backgrounds``
-        V images (H, W, 3) uint8 to put behind the scene (None: drawn from ``rng`` per view); ``gains``
-        V fixed camera gains (None: drawn per view): realistic, (white-balance gains (3,), auto-exposure
-        target level, focus and noise level from :func:`~handmvnet.synth.scene.sample_optics`); classic,
-        exposure × white-balance gains (3,). The other sensor effects and the JPEG
+        V images (H, W, 3) uint8 to put behind the scene (None: drawn from ``rng`` per view);
+        ``camera_settings`` V cameras' fixed settings (None: drawn per view): realistic, (white-balance
+        gains (3,), auto-exposure target level, (point spread, noise σ) from
+        :func:`~handmvnet.synth.scene.sample_optics`); classic, exposure × white-balance gains (3,). The
+        other sensor effects and the JPEG
         quality are drawn from ``rng``. In the realistic style the first lights cast shadows.
         """
         cfg = self.config
@@ -396,16 +397,16 @@ class SampleGenerator:
                                                          rig.cam_from_world[v], size, lighting, shadows)
                 self.render_seconds += time.perf_counter() - start
                 bg = backgrounds[v] if backgrounds is not None else self.background(rng, size)
+                fixed = None if camera_settings is None else camera_settings[v]
                 if realistic:
                     color = np.where(out.ids[..., None] > 0, out.color, S.tint(bg, lighting))
-                    wb, target, optics = (S.white_balance(rng, lighting), S.metering_target(rng),
-                                          None) if gains is None else gains[v]
+                    wb, target, optics = fixed or (S.white_balance(rng, lighting), S.metering_target(rng),
+                                                   None)
                     img = S.apply_camera(rng, _antialias(color, out.ids), wb * S.auto_exposure(color, target),
                                          optics)
-                else:
+                else:  # fixed None: apply_sensor draws the gain
                     color = np.where(out.ids[..., None] > 0, out.color, bg)
-                    gain = None if gains is None else gains[v]  # None: apply_sensor draws it
-                    img = S.apply_sensor(rng, _antialias(color, out.ids), gain)
+                    img = S.apply_sensor(rng, _antialias(color, out.ids), fixed)
                 images.append(self._encode(rng, img))
                 masks.append(out.ids == HAND_ID)
                 depths.append(out.depth)

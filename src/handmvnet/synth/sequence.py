@@ -241,14 +241,14 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
                      else classic.table_plane(rng, height))
     backgrounds = [gen.background(rng, (int(w), int(h))) for w, h in rig.image_size]
     if realistic:  # (white balance, metering target, focus and noise level) per camera
-        gains = [(S.white_balance(rng, lighting), S.metering_target(rng), S.sample_optics(rng))
-                 for _ in range(rig.num_views)]
+        cameras = [(S.white_balance(rng, lighting), S.metering_target(rng), S.sample_optics(rng))
+                   for _ in range(rig.num_views)]
     else:  # exposure × white balance per camera, as apply_sensor draws them
-        gains = [rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3) for _ in range(rig.num_views)]
+        cameras = [rng.uniform(0.75, 1.25) * rng.uniform(0.92, 1.08, 3) for _ in range(rig.num_views)]
     if len(cache) >= 2:  # frames arrive roughly in order: keep the current and the previous sequence
         cache.pop(next(iter(cache)))
     cache[s] = {"rig": rig, "trajectory": traj, "lighting": lighting, "skin": skin, "table": table,
-                "bend": bend, "sleeve": sleeve, "backgrounds": backgrounds, "gains": gains}
+                "bend": bend, "sleeve": sleeve, "backgrounds": backgrounds, "cameras": cameras}
     return cache[s]
 
 
@@ -273,7 +273,7 @@ def make_frame(gen: Any, index: int) -> Any:
                                            lighting=seq["lighting"], skin=seq["skin"],
                                            table=seq["table"] or False, occluders=False)
     return gen.render_sample(rng, seq["rig"], objects, seq["lighting"], joints, verts,
-                             backgrounds=seq["backgrounds"], gains=seq["gains"])
+                             backgrounds=seq["backgrounds"], camera_settings=seq["cameras"])
 
 
 # --------------------------------------------------------------------------------------- on disk
