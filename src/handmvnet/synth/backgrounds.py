@@ -69,10 +69,9 @@ def photo_background(rng: np.random.Generator, size: tuple[int, int], photos: tu
     ch = max(8, min(ih, int(cw * h / w)))
     x0 = int(rng.integers(0, max(iw - cw, 0) + 1))
     y0 = int(rng.integers(0, max(ih - ch, 0) + 1))
-    crop = img[y0:y0 + ch, x0:x0 + cw]
-    if rng.random() < 0.5:
-        crop = crop[:, ::-1]
-    out = cv2.resize(np.ascontiguousarray(crop), (w, h), interpolation=cv2.INTER_AREA)
+    out = cv2.resize(img[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_AREA)
+    if rng.random() < 0.5:  # mirrored after resizing: the same image without copying the crop
+        out = cv2.flip(out, 1)
     # one colour matrix: a tint for grey-scale images, then partial desaturation and a brightness
     grey = np.full((3, 3), 1.0 / 3.0)
     sample = out[::8, ::8].astype(np.int16)

@@ -184,15 +184,18 @@ def joint_visibility(joints_2d: np.ndarray, joint_depth: np.ndarray, ids: np.nda
     return inside & hand.any((1, 2))
 
 
+def _over(out: RenderOutput, background: np.ndarray) -> np.ndarray:
+    """The rendered objects of ``out`` over ``background`` (H, W, 3) uint8, which is overwritten."""
+    return cv2.copyTo(out.color, out.ids, np.ascontiguousarray(background, np.uint8))
+
+
 def _antialias(color: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """Soften the one-pixel staircase along object silhouettes (the rasteriser draws no AA)."""
-    edges = cv2.morphologyEx(ids, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    edges = cv2.morphologyEx(ids, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))  # > 0 on edges
     if not edges.any():
         return color
     soft = cv2.GaussianBlur(color, (3, 3), 0.7)
-    out = color.copy()
-    out[edges] = soft[edges]
-    return out
+    return cv2.copyTo(soft, edges, color.copy())
 
 
 # ------------------------------------------------------------------------------------------ generator
@@ -399,13 +402,13 @@ class SampleGenerator:
                 bg = backgrounds[v] if backgrounds is not None else self.background(rng, size)
                 fixed = None if camera_settings is None else camera_settings[v]
                 if realistic:
-                    color = np.where(out.ids[..., None] > 0, out.color, S.tint(bg, lighting))
+                    color = _over(out, S.tint(bg, lighting))
                     wb, target, optics = fixed or (S.white_balance(rng, lighting), S.metering_target(rng),
                                                    None)
                     img = S.apply_camera(rng, _antialias(color, out.ids), wb * S.auto_exposure(color, target),
                                          optics)
                 else:  # fixed None: apply_sensor draws the gain
-                    color = np.where(out.ids[..., None] > 0, out.color, bg)
+                    color = _over(out, bg.copy())
                     img = S.apply_sensor(rng, _antialias(color, out.ids), fixed)
                 images.append(self._encode(rng, img))
                 masks.append(out.ids == HAND_ID)
