@@ -249,9 +249,9 @@ def test_an_arm_that_would_go_through_the_table_rests_on_it():
                                np.linalg.norm(before - before.mean(1, keepdims=True), axis=-1), atol=1e-9)
     length = lambda r: np.linalg.norm(np.diff(r.mean(1), axis=0), axis=1).sum()  # noqa: E731
     assert length(after) == pytest.approx(length(before), rel=0.02)
-    # the far part runs flat, on the table
-    centres = after.mean(1)
-    assert np.ptp(centres[~kept][1:, 2]) < 1e-3 + 0.01  # section heights differ only by their thickness
+    # the far part runs flat, on the table: every section past the elbow touches it (its lowest point at
+    # the gap above the plane, whatever its thickness)
+    np.testing.assert_allclose(after[~kept][1:, :, 2].min(1), 0.002, atol=1e-3)
     # an arm above the plane is left as it is
     np.testing.assert_allclose(rest_on_plane(arm, -1.0), arm, atol=0)
 
@@ -300,7 +300,10 @@ def test_sleeve_covers_the_arm_from_its_cuff(gen):
         # the first faces run along the sleeve, section by section, at the first ring position
         along = mesh.face_normals[: 2 * (n - 1)]
         mid = (centres[cuff:-1] + centres[cuff + 1:]) / 2  # (n - 1, 3) between sections
+        axis = np.repeat(centres[cuff + 1:] - centres[cuff:-1], 2, axis=0)
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         radial = sleeve.vertices[sleeve.faces[: 2 * (n - 1)]].mean(1) - np.repeat(mid, 2, axis=0)
+        radial -= (radial * axis).sum(1, keepdims=True) * axis  # away from the arm's axis
         assert ((along * radial).sum(1) > 0).all()
     assert len(cuffs) >= 2  # cuffs at different heights
 

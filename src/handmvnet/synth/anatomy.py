@@ -27,13 +27,17 @@ from ..skeleton import FINGERS
 #: (A tube 20 % thinner, narrower than the hand it holds, gave the renders a mannequin's neck at the
 #: wrist; over four 64-sample sets of free hands MediaPipe found 80.8 % of the views with it, 83.9 % with
 #: this arm: docs/native_format.md.)
-#: Past the elbow (≈ 0.27 m) the arm goes on, straight, to 0.5 m, so that it leaves the frame in nearly
-#: every view as a real arm does instead of ending in mid-air (measured with the realism meter: MediaPipe
-#: found 77.7 % of the views with the arm cut at the elbow, 80.1 % with it leaving the frame).
+#: Past the elbow (≈ 0.27 m) the arm goes on, straight and as wide as an upper arm, so that it leaves the
+#: frame as a real arm does instead of ending in mid-air (measured with the realism meter: MediaPipe
+#: found 77.7 % of the views with the arm cut at the elbow, 80.1 % with it going on to 0.5 m). At 0.5 m
+#: its end was still inside 27–39 % of the preset rigs' views (a rounded stump in mid-air, where a real
+#: capture shows the shoulder and body); going on to 1.05 m it is inside 16–18 % of them, with the same
+#: detection rate (86.5 % against 86.8 % over four seeds).
 FOREARM_SECTIONS = np.array([
     [-0.012, 0.0269, 0.0175], [-0.030, 0.0298, 0.0196], [-0.050, 0.0316, 0.0215], [-0.080, 0.0330, 0.0232],
     [-0.120, 0.0353, 0.0256], [-0.170, 0.0380, 0.0285], [-0.220, 0.0398, 0.0306], [-0.270, 0.0403, 0.0313],
     [-0.340, 0.0408, 0.0322], [-0.420, 0.0414, 0.0331], [-0.500, 0.0420, 0.0339],
+    [-0.620, 0.0440, 0.0370], [-0.760, 0.0460, 0.0400], [-0.900, 0.0470, 0.0420], [-1.050, 0.0470, 0.0420],
 ])  # fmt: skip
 FOREARM_RING = 20
 #: The bend at the wrist blends in between these axial positions (metres behind the wrist joint).

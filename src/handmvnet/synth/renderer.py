@@ -144,8 +144,9 @@ float lit_fraction1(sampler2DShadow map, vec4 clip) {
     return (p.x < 0.0 || p.x > 1.0 || p.y < 0.0 || p.y > 1.0) ? 1.0 : texture(map, p);
 }
 void main() {
-    // PATTERN, DETAIL, SPECULAR, SKIN and REALISTIC are #defines: one program per material kind, because
-    // llvmpipe evaluates both sides of a branch (masked), so every optional fetch would cost every pixel.
+    // PATTERN, DETAIL, SPECULAR, SKIN, MARKS and REALISTIC are #defines: one program per material kind,
+    // because llvmpipe evaluates both sides of a branch (masked), so every optional fetch would cost every
+    // pixel.
     // REALISTIC 0 is the classic style's shading, kept exactly: no shadows, no AO, no Fresnel term
     vec3 p = v_obj * u_tex_scale + u_seed;
     float t = 0.0;
@@ -174,6 +175,7 @@ void main() {
     vec3 q = v_obj * vec3(u_mirror, 1.0, 1.0);
     float palmar = smoothstep(-0.001, -0.007, q.y) * smoothstep(0.125, 0.095, q.x);
     albedo = mix(albedo, u_color3 * (0.94 + 0.12 * t), palmar);
+#if MARKS
     vec3 mk = texture(u_marks, q * u_marks_a + u_marks_b).rgb;  // baked creases, nail, free edge
     albedo *= 1.0 - u_crease * mk.r;
     float nail = mk.g;
@@ -182,6 +184,7 @@ void main() {
     albedo = mix(albedo, mix(albedo, nail_col, 0.7), nail);
     spec_k = mix(spec_k, 0.45, nail);
     shininess = mix(shininess, 60.0, nail);
+#endif
 #endif
 #if DETAIL
     // fine grain; the same noise varies the specular strength (oily / dry skin)
@@ -246,7 +249,8 @@ class Material:
     ``detail`` False skips the fine grain and specular variation (for large, cheap surfaces).
     ``skin`` True shades creases (× ``crease``), nails and the lighter palm (``color3``) from ``marks``
     (the volume of :func:`handmvnet.synth.anatomy.bake_marks`), looked up at the object coordinates (the
-    rest-pose template, x mirrored when ``mirror`` is -1 for a left hand), with red-shifted wrap lighting.
+    rest-pose template, x mirrored when ``mirror`` is -1 for a left hand), with red-shifted wrap lighting;
+    a skin with ``marks`` None (the forearm's) has the palm colour and the lighting but no lookup.
     ``realistic`` True lights it with the realistic style's shading: the shadow maps of
     :meth:`Renderer.shadow_maps`, per-vertex ambient occlusion (:attr:`MeshObject.ao`) and a
     Fresnel-weighted highlight; False keeps the classic style's plain Blinn-Phong (``skin`` needs True).
@@ -509,11 +513,11 @@ class Renderer:
         """The shader program specialised for a material's pattern, detail, specular, skin and style
         (compiled once)."""
         key = (PATTERNS[m.pattern], int(m.detail), int(m.specular > 0), int(m.skin and m.realistic),
-               int(m.realistic))
+               int(m.realistic), int(_has_marks(m)))
         if key not in self._programs:
             head, rest = _FRAGMENT_SHADER.split("\n", 2)[1:]
             defines = (f"#define PATTERN {key[0]}\n#define DETAIL {key[1]}\n#define SPECULAR {key[2]}\n"
-                       f"#define SKIN {key[3]}\n#define REALISTIC {key[4]}\n")
+                       f"#define SKIN {key[3]}\n#define REALISTIC {key[4]}\n#define MARKS {key[5]}\n")
             source = head + "\n" + defines + rest  # the defines go right after #version
             prog = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=source)
             for name, unit in (("u_noise", 0), ("u_shadow0", 1), ("u_shadow1", 2), ("u_marks", 3)):
@@ -546,7 +550,7 @@ class Renderer:
                                              index_buffer=ibo,
                                              index_element_size=4)
             values = self._material_uniforms(obj.material, obj.object_id)
-            if obj.material.skin and obj.material.realistic:
+            if _has_marks(obj.material):
                 values.update(self._marks_uniforms(obj.material))
             uploaded.append((obj, vao, vbo, ibo, svao, _bind(prog, values)))  # the same in every view
         return uploaded
@@ -649,16 +653,14 @@ class Renderer:
         return out
 
     def _marks_texture(self, m: Material) -> Any:
-        """The 3D texture of a skin material's baked marks (uploaded once per volume), or a blank one."""
+        """The 3D texture of a skin material's baked marks (uploaded once per volume; ``m.marks`` set)."""
         import moderngl
 
         vol = m.marks
-        key = id(vol) if vol is not None else None
+        key = id(vol)
         if getattr(self, "_marks", None) is None or self._marks[0] != key:
             if getattr(self, "_marks", None) is not None:
                 self._marks[1].release()
-            if vol is None:
-                vol = np.zeros((2, 2, 2, 4), np.uint8)
             d, h, w = vol.shape[:3]
             tex = self.ctx.texture3d((w, h, d), 4, np.ascontiguousarray(vol).tobytes())
             tex.build_mipmaps()
@@ -714,7 +716,7 @@ class Renderer:
             if id(vao.program) not in done:  # programs shared by several objects get the view's once
                 _write(_bind(vao.program, shared))
                 done.add(id(vao.program))
-            if obj.material.skin and obj.material.realistic:
+            if _has_marks(obj.material):
                 self._marks_texture(obj.material)[1].use(location=3)
             _write(material)
             self._cull(obj.cull_back)
@@ -753,6 +755,12 @@ class Renderer:
             prog.release()
         self._programs.clear()
         self.ctx.release()
+
+
+def _has_marks(m: Material) -> bool:
+    """Whether a material's shading looks up baked skin marks (a realistic skin with a volume; a skin
+    without one, such as the forearm's, skips the lookup)."""
+    return bool(m.skin and m.realistic and m.marks is not None)
 
 
 def _bind(prog: Any, values: dict[str, Any]) -> list[tuple[Any, Any]]:

@@ -7,7 +7,7 @@ display gamma); images are uint8 (H, W, 3) RGB.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -310,8 +310,11 @@ def dress_hand(verts: np.ndarray, faces: np.ndarray, rest_vertices: np.ndarray, 
     rest, arm_faces = forearm
     arm = pose_forearm(rest, bend, rotation, joints[0], scale, side)
     coords = rest * (np.array([-1.0, 1.0, 1.0]) if side == "left" else 1.0)
+    # the arm's skin without the marks volume: it lies beyond the volume but for the first centimetres,
+    # and skipping the lookup saves a texture fetch on every arm pixel
+    arm_skin = replace(skin, marks=None)
     return [MeshObject(verts, faces, skin, HAND_ID, object_coords=rest_vertices),
-            MeshObject(arm, forearm_faces(arm_faces, side), skin, ARM_ID, object_coords=coords)]
+            MeshObject(arm, forearm_faces(arm_faces, side), arm_skin, ARM_ID, object_coords=coords)]
 
 
 #: Where a sleeve's cuff ends (``handmvnet synth --sleeves P``): the first forearm section it covers
@@ -385,12 +388,13 @@ def sleeve_mesh(arm: MeshObject, sleeve: Sleeve, scale: float = 1.0, floor: floa
 
 
 def forearm_spheres(arm: MeshObject) -> np.ndarray:
-    """Four occluder spheres (4, 4) along a forearm mesh from :func:`dress_hand`."""
+    """Four occluder spheres (4, 4) along the first half metre of a forearm mesh from :func:`dress_hand`
+    (sections 1 to 10, 3 to 50 cm behind the wrist; the arm beyond is too far to shade the hand)."""
     from .anatomy import FOREARM_RING
 
     v = arm.vertices[:-1].reshape(-1, FOREARM_RING, 3)
     centres = v.mean(1)  # section centres, wrist → elbow
-    idx = np.linspace(1, len(centres) - 1, 4).astype(int)
+    idx = np.linspace(1, 10, 4).astype(int)
     radii = np.linalg.norm(v - centres[:, None], axis=-1).mean(1)
     return np.concatenate([centres[idx], radii[idx, None] * 0.9], 1)
 
