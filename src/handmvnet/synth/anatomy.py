@@ -40,6 +40,9 @@ FOREARM_SECTIONS = np.array([
     [-0.620, 0.0440, 0.0370], [-0.760, 0.0460, 0.0400], [-0.900, 0.0470, 0.0420], [-1.050, 0.0470, 0.0420],
 ])  # fmt: skip
 FOREARM_RING = 20
+#: How far behind the wrist (metres) the arm shades the hand: the ambient-occlusion spheres come from the
+#: sections within it (the arm beyond is too far from the hand to darken it).
+ARM_AO_REACH = 0.5
 #: The bend at the wrist blends in between these axial positions (metres behind the wrist joint).
 BEND_BLEND = (-0.02, -0.07)
 

@@ -510,8 +510,8 @@ class Renderer:
         return self._warps[key]
 
     def program(self, m: Material) -> Any:
-        """The shader program specialised for a material's pattern, detail, specular, skin and style
-        (compiled once)."""
+        """The shader program specialised for a material's pattern, detail, specular, skin, marks and
+        style (compiled once)."""
         key = (PATTERNS[m.pattern], int(m.detail), int(m.specular > 0), int(m.skin and m.realistic),
                int(m.realistic), int(_has_marks(m)))
         if key not in self._programs:

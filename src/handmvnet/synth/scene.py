@@ -388,13 +388,14 @@ def sleeve_mesh(arm: MeshObject, sleeve: Sleeve, scale: float = 1.0, floor: floa
 
 
 def forearm_spheres(arm: MeshObject) -> np.ndarray:
-    """Four occluder spheres (4, 4) along the first half metre of a forearm mesh from :func:`dress_hand`
-    (sections 1 to 10, 3 to 50 cm behind the wrist; the arm beyond is too far to shade the hand)."""
-    from .anatomy import FOREARM_RING
+    """Four occluder spheres (4, 4) along a forearm mesh from :func:`dress_hand`, from its second section
+    to the last one within :data:`~handmvnet.synth.anatomy.ARM_AO_REACH` of the wrist."""
+    from .anatomy import ARM_AO_REACH, FOREARM_RING, FOREARM_SECTIONS
 
     v = arm.vertices[:-1].reshape(-1, FOREARM_RING, 3)
     centres = v.mean(1)  # section centres, wrist → elbow
-    idx = np.linspace(1, 10, 4).astype(int)
+    last = int(np.flatnonzero(-FOREARM_SECTIONS[:, 0] <= ARM_AO_REACH + 1e-9)[-1])
+    idx = np.linspace(1, last, 4).astype(int)
     radii = np.linalg.norm(v - centres[:, None], axis=-1).mean(1)
     return np.concatenate([centres[idx], radii[idx, None] * 0.9], 1)
 
