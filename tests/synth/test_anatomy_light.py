@@ -256,6 +256,42 @@ def test_an_arm_that_would_go_through_the_table_rests_on_it():
     np.testing.assert_allclose(rest_on_plane(arm, -1.0), arm, atol=0)
 
 
+def test_an_arm_swinging_through_vertical_lies_still_with_a_heading():
+    """An arm pointing down into the table, swung through vertical: its own horizontal direction turns
+    half round, so laid along it the arm jumps across; laid with a heading it moves on continuously,
+    stays on the table, and runs along its own direction where that is the heading's."""
+    rest, _ = forearm_rest()
+    straight = wrist_bend(0.0, 0.0)
+    wrist = np.array([0.0, 0.0, 0.12])
+
+    def arm(deg):  # the forearm's direction tilted ``deg`` from straight down, in the x–z plane
+        t = np.radians(deg)
+        down = np.array([np.sin(t), 0.02, -np.cos(t)])
+        down /= np.linalg.norm(down)
+        rot = np.empty((3, 3))
+        rot[:, 0] = -down  # pose_forearm lays the arm along the template's −x
+        rot[:, 1] = np.cross(down, [0.0, 1.0, 0.0])
+        rot[:, 1] /= np.linalg.norm(rot[:, 1])
+        rot[:, 2] = np.cross(rot[:, 0], rot[:, 1])
+        return pose_forearm(rest, straight, rot, wrist)
+
+    tilts = np.arange(-12.0, 12.01, 0.5)
+    heading = np.array([1.0, 0.0, 0.0])
+    ends = {}
+    for key, h in (("own", None), ("heading", heading)):
+        laid = [rest_on_plane(arm(d), 0.0, heading=h) for d in tilts]
+        ends[key] = np.linalg.norm(np.diff([a[-1] for a in laid], axis=0), axis=1)
+        if h is not None:
+            assert min(a[:, 2].min() for a in laid) >= 0.002 - 1e-9
+    free = np.linalg.norm(np.diff([arm(d)[-1] for d in tilts], axis=0), axis=1)  # ≈ 0.9 cm a step
+    assert ends["own"].max() > 0.2  # the sweep does cross the jump: its far end leaps 20 cm or more
+    assert ends["heading"].max() <= free.max() + 1e-3
+    # an arm sloping along the heading runs on as it would on its own
+    along = np.array([np.sin(np.radians(30.0)), 0.02, 0.0])
+    np.testing.assert_allclose(rest_on_plane(arm(30.0), 0.0, heading=along), rest_on_plane(arm(30.0), 0.0),
+                               atol=1e-9)
+
+
 def test_the_arm_never_goes_through_the_table(gen):
     for index in range(4):
         rng, rig, verts, joints, palm, rot = posed(gen, index)

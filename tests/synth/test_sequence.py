@@ -131,3 +131,32 @@ def test_bad_sequences_file(tmp_path):
         read_sequences(tmp_path)
     with pytest.raises(InputError):
         render_sequences(tmp_path / "x", sequences=1, frames=1)
+
+
+def test_the_arm_on_the_table_moves_with_the_hand():
+    """Where the forearm lies on the table its far end moves from frame to frame no more than the far
+    end of the same arm held free (a laid arm that jumped from side to side would move far more)."""
+    from handmvnet.synth.anatomy import pose_forearm
+    from handmvnet.synth.compose import _static, hand_scale
+    from handmvnet.synth.sequence import frame_scene
+
+    g = SampleGenerator(SynthConfig(rig="mvhand", image_size=SIZE, sequence_frames=30, fps=30.0, seed=0,
+                                    style="realistic"))
+    rest = _static(g)["forearm"][0]
+    laid_frames = 0
+    for s in range(8):
+        ends = []
+        for k in range(30):
+            seq, joints, _, objects, _ = frame_scene(g, s * 30 + k)
+            if seq["table"] is None:
+                break
+            rot = seq["trajectory"].at(seq["trajectory"].start + k / 30.0)[1]
+            free = pose_forearm(rest, seq["bend"], rot, joints[0], hand_scale(g, joints), g.config.side)
+            laid = objects[1].vertices
+            assert laid[:, 2].min() >= float(seq["table"].vertices[0, 2])
+            laid_frames += not np.allclose(laid, free)
+            ends.append((free[-1], laid[-1]))
+        for (f0, l0), (f1, l1) in zip(ends[:-1], ends[1:]):
+            assert np.linalg.norm(l1 - l0) <= np.linalg.norm(f1 - f0) + 0.02, f"sequence {s}"
+    assert laid_frames > 60  # the arm did lie on the table in many frames
+    g.renderer.close()

@@ -43,6 +43,12 @@ FOREARM_RING = 20
 #: How far behind the wrist (metres) the arm shades the hand: the ambient-occlusion spheres come from the
 #: sections within it (the arm beyond is too far from the hand to darken it).
 ARM_AO_REACH = 0.5
+#: How much an arm laid on a table with a heading (:func:`rest_on_plane`) keeps its own horizontal
+#: direction: it runs along ``heading + HEADING_PULL · own``, ``own`` the horizontal part of the arm's
+#: unit direction. Below 1 the sum never vanishes, so the direction is continuous in the arm's; an arm
+#: sloping 45° and turned 30° from the heading runs on 12° from it (the upper arm swings less than the
+#: forearm, its shoulder staying put).
+HEADING_PULL = 0.9
 #: The bend at the wrist blends in between these axial positions (metres behind the wrist joint).
 BEND_BLEND = (-0.02, -0.07)
 
@@ -187,11 +193,18 @@ def pose_forearm(rest: np.ndarray, bend: np.ndarray, rotation: np.ndarray, wrist
     return (bent * scale) @ np.asarray(rotation, np.float64).T + np.asarray(wrist, np.float64)
 
 
-def rest_on_plane(arm: np.ndarray, height: float, gap: float = 0.002) -> np.ndarray:
+def rest_on_plane(arm: np.ndarray, height: float, gap: float = 0.002,
+                  heading: np.ndarray | None = None) -> np.ndarray:
     """The posed arm (M, 3) of :func:`pose_forearm`, laid on the horizontal plane ``z = height`` (world z
     up, metres) where it would go through it: from the first section that would dip below the plane on,
-    the arm turns (an elbow resting on the table) and runs on horizontally, in the direction it had,
-    ``gap`` above the plane. Sections before it, and an arm that stays above the plane, are unchanged."""
+    the arm turns (an elbow resting on the table) and runs on horizontally, ``gap`` above the plane.
+    Sections before it, and an arm that stays above the plane, are unchanged.
+
+    Without ``heading`` it runs on in the horizontal direction it had (an arm pointing straight down is
+    left as it is). With a ``heading`` (3,), the horizontal direction towards the body (world), it runs
+    in that direction plus :data:`HEADING_PULL` times the arm's unit direction's horizontal part: the
+    direction changes continuously with the arm's, also through an arm pointing straight down, whose
+    own horizontal direction swings round (a sequence keeps one heading: :mod:`handmvnet.synth.sequence`)."""
     from ..geometry.rotations import rotvec_to_matrix
 
     v = np.asarray(arm, np.float64)
@@ -203,10 +216,16 @@ def rest_on_plane(arm: np.ndarray, height: float, gap: float = 0.002) -> np.ndar
         return v.copy()
     k = int(below[0])  # the first section that would touch; the elbow is at the one before
     axis = centres[k] - centres[k - 1]
-    flat = axis * np.array([1.0, 1.0, 0.0])
-    if np.linalg.norm(flat) < 1e-6 * np.linalg.norm(axis):  # straight down: no direction to run in
-        return v.copy()
-    a, d = axis / np.linalg.norm(axis), flat / np.linalg.norm(flat)
+    if heading is not None:
+        # the direction of the straight part past the wrist bend: the local one changes abruptly where
+        # the first touching section moves from inside the bend to beyond it
+        a = _unit(centres[-1] - centres[-2])
+        d = _unit(HEADING_PULL * a * np.array([1.0, 1.0, 0.0]) + _unit(heading * np.array([1.0, 1.0, 0.0])))
+    else:
+        flat = axis * np.array([1.0, 1.0, 0.0])
+        if np.linalg.norm(flat) < 1e-6 * np.linalg.norm(axis):  # straight down: no direction to run in
+            return v.copy()
+        a, d = axis / np.linalg.norm(axis), flat / np.linalg.norm(flat)
     turn = np.cross(a, d)
     angle = np.arctan2(np.linalg.norm(turn), a @ d)
     rot = rotvec_to_matrix(turn / max(np.linalg.norm(turn), 1e-12) * angle)

@@ -63,13 +63,15 @@ def compose_scene(gen: Any, rng: np.random.Generator, rig: Any, verts: np.ndarra
                   rotation: np.ndarray, palm: np.ndarray, lighting: S.Lighting | None = None,
                   skin: S.Material | None = None, bend: np.ndarray | None = None,
                   table: MeshObject | None | bool = True, occluders: bool = True, held: Any = None,
-                  sleeve: S.Sleeve | None | bool = True) -> tuple[list[MeshObject], S.Lighting]:
+                  sleeve: S.Sleeve | None | bool = True, arm_heading: np.ndarray | None = None
+                  ) -> tuple[list[MeshObject], S.Lighting]:
     """Objects (the hand first, then its forearm) and lights of one sample.
 
     ``verts`` (N, 3), ``joints`` (21, 3) world metres; ``rotation`` (3, 3) the hand's global rotation;
     ``palm`` (3,) its palm normal. ``lighting``, ``skin``, ``bend`` (3, 3), ``table`` and ``sleeve`` are
     drawn when None / True (``table`` False: no support surface; a MeshObject: that one; ``sleeve``
-    None or False: a bare forearm).
+    None or False: a bare forearm). ``arm_heading`` (3,): the direction the arm runs in on the table
+    (:func:`~handmvnet.synth.anatomy.rest_on_plane`); None: its own.
     """
     cfg = gen.config
     lighting = S.sample_lighting(rng) if lighting is None else lighting
@@ -96,7 +98,8 @@ def compose_scene(gen: Any, rng: np.random.Generator, rig: Any, verts: np.ndarra
         table = None
     if table is not None:
         objects.append(table)
-        objects[1].vertices = rest_on_plane(objects[1].vertices, float(table.vertices[0, 2]))
+        objects[1].vertices = rest_on_plane(objects[1].vertices, float(table.vertices[0, 2]),
+                                            heading=arm_heading)
         if occluders and rng.random() < 0.5 * cfg.occluder_probability:
             objects.append(S.standing_object(rng, table, joints))
     from .shading import hand_spheres

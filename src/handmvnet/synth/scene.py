@@ -295,6 +295,19 @@ def choose_forearm_bend(rng: np.random.Generator, rotation: np.ndarray, wrist: n
     return best
 
 
+def arm_heading(rotations: np.ndarray, bend: np.ndarray, side: str) -> np.ndarray | None:
+    """The horizontal direction (3,) the arm of a moving hand runs in where it lies on a table
+    (:func:`~handmvnet.synth.anatomy.rest_on_plane`'s ``heading``): the mean horizontal part of the
+    forearm's direction over the hand's global ``rotations`` (T, 3, 3) with the wrist ``bend`` (3, 3).
+    None when those cancel out (the arm's own direction is used then)."""
+    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)  # see anatomy.pose_forearm
+    axes = np.asarray(rotations, np.float64) @ (mirror @ np.asarray(bend) @ np.array([-1.0, 0.0, 0.0]))
+    mean = axes[:, :2].mean(0)
+    if np.linalg.norm(mean) < 0.05:
+        return None
+    return np.array([*(mean / np.linalg.norm(mean)), 0.0])
+
+
 def dress_hand(verts: np.ndarray, faces: np.ndarray, rest_vertices: np.ndarray, joints: np.ndarray,
                rotation: np.ndarray, skin: Material, side: str, bend: np.ndarray,
                forearm: tuple[np.ndarray, np.ndarray], scale: float = 1.0) -> list[MeshObject]:

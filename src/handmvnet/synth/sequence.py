@@ -225,10 +225,14 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
     lighting = S.sample_lighting(rng) if realistic else classic.sample_lighting(rng)
     skin = sample_skin(gen, rng) if realistic else classic.sample_skin(rng)
     angles0, rot0, centre0 = traj.at(traj.start)
-    bend = None
+    bend = heading = None
     if realistic:
         bend = S.choose_forearm_bend(rng, rot0, _hand_at(gen, {"trajectory": traj}, traj.start)[1][0],
                                      rig.camera_centres(), cfg.side)
+        # one direction for the arm on the table through the sequence: the arm's own swings round when
+        # it points down into the table, and the laid arm would jump from side to side
+        heading = S.arm_heading(traj.at(np.linspace(traj.start, traj.start + duration, 33))[1], bend,
+                                cfg.side)
     sleeve = S.sample_sleeve(rng, cfg.sleeve_probability) if realistic else None
     # the support surface sits under the lowest point the hand reaches during the sequence
     lowest = float(_hand_at(gen, {"trajectory": traj}, np.linspace(traj.start, traj.start + duration, 9)
@@ -248,12 +252,17 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
     if len(cache) >= 2:  # frames arrive roughly in order: keep the current and the previous sequence
         cache.pop(next(iter(cache)))
     cache[s] = {"rig": rig, "trajectory": traj, "lighting": lighting, "skin": skin, "table": table,
-                "bend": bend, "sleeve": sleeve, "backgrounds": backgrounds, "cameras": cameras}
+                "bend": bend, "arm_heading": heading, "sleeve": sleeve, "backgrounds": backgrounds,
+                "cameras": cameras}
     return cache[s]
 
 
-def make_frame(gen: Any, index: int) -> Any:
-    """Sample ``index`` = frame k of sequence s (``index = s·N + k``) as a GeneratedSample."""
+def frame_scene(gen: Any, index: int
+                ) -> tuple[dict[str, Any], np.ndarray, np.ndarray, list[Any], np.random.Generator]:
+    """What sample ``index`` = frame k of sequence s (``index = s·N + k``) shows, before rendering:
+    the sequence's static part (:func:`_sequence`), the frame's joints (21, 3) and vertices (N, 3)
+    scene metres, its scene objects (the hand first, then its forearm) and its random stream (left
+    for the sensor effects)."""
     from . import classic
     from .compose import compose_scene
 
@@ -267,11 +276,18 @@ def make_frame(gen: Any, index: int) -> Any:
     if cfg.style == "realistic":
         objects, _ = compose_scene(gen, rng, seq["rig"], verts, joints, rotation, palm,
                                    lighting=seq["lighting"], skin=seq["skin"], bend=seq["bend"],
-                                   table=seq["table"] or False, occluders=False, sleeve=seq["sleeve"])
+                                   table=seq["table"] or False, occluders=False, sleeve=seq["sleeve"],
+                                   arm_heading=seq["arm_heading"])
     else:
         objects, _ = classic.compose_scene(gen, rng, seq["rig"], verts, joints, palm,
                                            lighting=seq["lighting"], skin=seq["skin"],
                                            table=seq["table"] or False, occluders=False)
+    return seq, joints, verts, objects, rng
+
+
+def make_frame(gen: Any, index: int) -> Any:
+    """Sample ``index`` = frame k of sequence s (``index = s·N + k``) as a GeneratedSample."""
+    seq, joints, verts, objects, rng = frame_scene(gen, index)
     return gen.render_sample(rng, seq["rig"], objects, seq["lighting"], joints, verts,
                              backgrounds=seq["backgrounds"], camera_settings=seq["cameras"])
 
