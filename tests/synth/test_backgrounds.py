@@ -41,10 +41,30 @@ def test_photographs_load_lazily_and_only_the_licensed_ones(monkeypatch, fresh_l
     fake_skimage(monkeypatch, {"coffee": colour, "camera": grey, "rocket": broken,
                                "motorcycle_left": colour})
     photos = B.photo_library()
-    assert len(photos) == 2  # coffee and camera; rocket failed; motorcycle is not in PHOTOS
-    assert all(p.shape[2] == 3 and p.dtype == np.uint8 for p in photos)
+    assert [p.name for p in photos] == ["coffee", "camera"]  # rocket failed; motorcycle is not in PHOTOS
+    assert all(p.image.shape[2] == 3 and p.image.dtype == np.uint8 for p in photos)
+    assert not any(p.surface for p in photos)
     out = B.photo_background(np.random.default_rng(0), (64, 48), photos)
     assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+
+
+def green_share(img: np.ndarray) -> float:
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return float(((g > 60) & (g > 2 * np.maximum(r, b))).mean())
+
+
+def test_a_surface_photo_fills_the_view_anything_else_hangs_in_a_room():
+    """A photo of a thing (a cup, a face) filling the view would show it larger than the hand in front
+    of it: it hangs on a room's wall, a quarter to three fifths of the view wide; a surface fills it."""
+    green = np.zeros((300, 400, 3), np.uint8)
+    green[..., 1] = 255
+    rng = np.random.default_rng(4)
+    wall = [B.Photo("brick", green, True)]
+    thing = [B.Photo("coffee", green, False)]
+    assert min(green_share(B.photo_background(rng, (160, 120), wall)) for _ in range(6)) > 0.95
+    shares = [green_share(B.photo_background(rng, (160, 120), thing)) for _ in range(30)]
+    assert max(shares) < 0.6  # never the whole view: a picture inside a room
+    assert np.median(shares) > 0.05  # but seen in it, not lost off its edge
 
 
 def test_without_scikit_image_rooms_are_used(monkeypatch, fresh_library):

@@ -8,18 +8,25 @@ behind the rendered hand (where the support surface does not cover the view) goe
   that are free to reuse (:data:`PHOTOS`: CC0 or public domain, as their ``skimage.data`` docstrings
   state; the Middlebury motorcycle pair and the others are left out). Without scikit-image (or when one
   image fails to load) the rest are used, and with none at all every view gets a procedural scene —
-  :func:`photo_library` says which, :data:`PHOTO_SHARE` of the views use a photo otherwise;
+  :func:`photo_library` says which, :data:`PHOTO_SHARE` of the views use a photo otherwise. A photo of
+  a surface (:data:`SURFACE_PHOTOS`: a brick wall, grass, gravel) fills the view, as a wall or floor
+  close behind the hand would. The others show a thing or a person from close by (a cup, a cat, a
+  face): filling the view they would be a cat's eye or a face larger than the hand, far from anything
+  a camera sees behind a hand at arm's length, so they hang in a procedural room as a framed picture,
+  poster or screen, a quarter to three fifths of the view wide;
 * a **procedural room** (:func:`procedural_room`): a wall lit by a lamp falloff, a far table or floor
   edge, furniture, shelves, screens, windows and doors as flat shapes, a pegboard or tiles for a lab,
   in the muted colours of real interiors (saturation ≤ 0.35), defocused.
 
-Photographs are cut (random crop, 35–100 % of the image), sometimes mirrored, turned grey-scale ones into
-colour with a tint, partially desaturated, scaled in brightness and defocused like a background.
+Photographs are cut (random crop, 35–100 % of the image; 60–100 % for a picture), sometimes mirrored,
+turned grey-scale ones into colour with a tint, partially desaturated, scaled in brightness and
+defocused like a background.
 """
 
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
@@ -29,14 +36,26 @@ import numpy as np
 #: public domain: astronaut, rocket, hubble_deep_field, clock).
 PHOTOS = ("coffee", "chelsea", "brick", "grass", "gravel", "camera", "astronaut", "rocket",
           "hubble_deep_field", "clock")
+#: The :data:`PHOTOS` of a surface, shown filling the view; the others hang in a room as a picture.
+SURFACE_PHOTOS = ("brick", "grass", "gravel")
 #: Share of the views (without user images) whose background is a photograph when some are available.
 PHOTO_SHARE = 0.5
 
 
+@dataclass(frozen=True)
+class Photo:
+    """One loaded photograph: its :data:`PHOTOS` name, the image (H, W, 3) uint8 RGB, and whether it
+    shows a surface (:data:`SURFACE_PHOTOS`)."""
+
+    name: str
+    image: np.ndarray
+    surface: bool
+
+
 @lru_cache(maxsize=1)
-def photo_library() -> tuple[np.ndarray, ...]:
-    """The :data:`PHOTOS` that load, as (H, W, 3) uint8 RGB (grey-scale ones stacked, so that all three
-    channels are equal), once per process; empty (with one warning) when scikit-image is not installed."""
+def photo_library() -> tuple[Photo, ...]:
+    """The :data:`PHOTOS` that load (grey-scale ones stacked, so that all three channels are equal), once
+    per process; empty (with one warning) when scikit-image is not installed."""
     try:
         import skimage.data as data
     except ImportError:
@@ -53,33 +72,44 @@ def photo_library() -> tuple[np.ndarray, ...]:
             img = np.repeat(img[..., None], 3, -1)
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] < 3:
             continue
-        out.append(np.ascontiguousarray(img[..., :3]))
+        out.append(Photo(name, np.ascontiguousarray(img[..., :3]), name in SURFACE_PHOTOS))
     return tuple(out)
 
 
-def photo_background(rng: np.random.Generator, size: tuple[int, int], photos: tuple[np.ndarray, ...]
+def photo_background(rng: np.random.Generator, size: tuple[int, int], photos: tuple[Photo, ...]
                      ) -> np.ndarray:
-    """A background (H, W, 3) uint8 of ``size`` (W, H) cut from one of ``photos`` (see the module
-    docstring for the changes made to it)."""
+    """A background (H, W, 3) uint8 of ``size`` (W, H) with one of ``photos``: a surface filling the
+    view, anything else as a picture in a procedural room (see the module docstring)."""
     w, h = size
-    img = photos[int(rng.integers(0, len(photos)))]
+    photo = photos[int(rng.integers(0, len(photos)))]
+    if not photo.surface:
+        return procedural_room(rng, size, picture=photo.image)
+    return _defocus(rng, _treated_crop(rng, photo.image, w / h, (0.35, 1.0), (w, h)))
+
+
+def _treated_crop(rng: np.random.Generator, img: np.ndarray, aspect: float, share: tuple[float, float],
+                  size: tuple[int, int] | None = None) -> np.ndarray:
+    """A crop of ``img`` of width / height ``aspect`` (a ``share`` range of the largest such crop),
+    resized to ``size`` (W, H) when given, sometimes mirrored, and with a photograph's colour changes: a
+    tint for a grey-scale image, then partial desaturation and a brightness."""
     ih, iw = img.shape[:2]
-    scale = rng.uniform(0.35, 1.0)
-    cw = max(8, int(min(iw, ih * w / h) * scale))
-    ch = max(8, min(ih, int(cw * h / w)))
+    scale = rng.uniform(*share)
+    cw = max(8, int(min(iw, ih * aspect) * scale))
+    ch = max(8, min(ih, int(cw / aspect)))
     x0 = int(rng.integers(0, max(iw - cw, 0) + 1))
     y0 = int(rng.integers(0, max(ih - ch, 0) + 1))
-    out = cv2.resize(img[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_AREA)
+    out = img[y0:y0 + ch, x0:x0 + cw]
+    if size is not None:
+        out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
     if rng.random() < 0.5:  # mirrored after resizing: the same image without copying the crop
         out = cv2.flip(out, 1)
-    # one colour matrix: a tint for grey-scale images, then partial desaturation and a brightness
     grey = np.full((3, 3), 1.0 / 3.0)
     sample = out[::8, ::8].astype(np.int16)
     is_grey = not np.abs(sample - sample[..., :1]).any()
     colour = grey * (_muted_colour(rng, 0.25)[:, None] / 0.6) if is_grey else np.eye(3)
     mute = rng.uniform(0.0, 0.4)
     m = rng.uniform(0.6, 1.15) * ((1.0 - mute) * np.eye(3) + mute * grey) @ colour
-    return _defocus(rng, cv2.transform(out, m.astype(np.float32)))
+    return cv2.transform(np.ascontiguousarray(out), m.astype(np.float32))
 
 
 def _muted_colour(rng: np.random.Generator, max_saturation: float = 0.35, value: tuple[float, float] =
@@ -96,9 +126,11 @@ def _defocus(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0.3 else img
 
 
-def procedural_room(rng: np.random.Generator, size: tuple[int, int], detail: int = 4) -> np.ndarray:
+def procedural_room(rng: np.random.Generator, size: tuple[int, int], detail: int = 4,
+                    picture: np.ndarray | None = None) -> np.ndarray:
     """A room, office or lab behind the hand, (H, W, 3) uint8 for ``size`` (W, H), drawn at 1/``detail``
-    of the resolution and upsampled (it is defocused anyway)."""
+    of the resolution and upsampled (it is defocused anyway); with a ``picture`` (h, w, 3) uint8 RGB
+    framed on its wall (:func:`_hang`)."""
     w, h = size
     sw, sh = max(16, -(-w // detail)), max(16, -(-h // detail))
     lab = rng.random() < 0.3
@@ -119,7 +151,41 @@ def procedural_room(rng: np.random.Generator, size: tuple[int, int], detail: int
         img[dots] *= 0.6
     img += rng.uniform(0.0, 0.04) * (rng.random((sh, sw, 1), dtype=np.float32) - 0.5)
     small = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
-    return _defocus(rng, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+    room = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    if picture is not None:
+        _hang(rng, room, picture, horizon / sh)
+    return _defocus(rng, room)
+
+
+def _hang(rng: np.random.Generator, room: np.ndarray, picture: np.ndarray, horizon: float) -> None:
+    """Frame a crop of ``picture`` on the wall of ``room`` (H, W, 3) uint8 in place: a quarter to three
+    fifths of the view wide, above the far table or floor edge at ``horizon`` (a fraction of the height)
+    where it fits, possibly running over the view's edge, dimmer than the lamp-lit wall, in a dark,
+    light or wooden frame."""
+    h, w = room.shape[:2]
+    ph, pw = picture.shape[:2]
+    aspect = float(np.clip(pw / ph * rng.uniform(0.8, 1.25), 0.6, 1.8))
+    width = int(rng.uniform(0.25, 0.6) * w)
+    height = min(int(width / aspect), int(0.8 * h))
+    if width < 8 or height < 8:
+        return
+    crop = _treated_crop(rng, picture, width / height, (0.6, 1.0), (width, height))
+    crop = cv2.convertScaleAbs(crop, alpha=rng.uniform(0.7, 1.0))
+    border = max(1, int(rng.uniform(0.008, 0.025) * w))
+    frame = (np.array([rng.uniform(0.05, 0.2)] * 3) if rng.random() < 0.5 else
+             _muted_colour(rng, 0.3, (0.3, 0.9)))
+    x0 = int(rng.uniform(-0.15 * width, w - 0.85 * width))
+    y0 = int(rng.uniform(0.02 * h, max(horizon * h - height, 0.02 * h + 1)))
+    # the frame, then the picture inside it, each clipped to the view
+    for (ax, ay, bx, by), fill in (((x0 - border, y0 - border, x0 + width + border, y0 + height + border),
+                                    None), ((x0, y0, x0 + width, y0 + height), crop)):
+        cx0, cy0, cx1, cy1 = max(ax, 0), max(ay, 0), min(bx, w), min(by, h)
+        if cx1 <= cx0 or cy1 <= cy0:
+            return
+        if fill is None:
+            room[cy0:cy1, cx0:cx1] = (np.clip(frame, 0, 1) * 255 + 0.5).astype(np.uint8)
+        else:
+            room[cy0:cy1, cx0:cx1] = fill[cy0 - ay:cy1 - ay, cx0 - ax:cx1 - ax]
 
 
 def _furniture(rng: np.random.Generator, img: np.ndarray, horizon: int, lab: bool) -> None:
