@@ -136,6 +136,7 @@ def test_bad_sequences_file(tmp_path):
 def test_the_arm_on_the_table_moves_with_the_hand():
     """Where the forearm lies on the table its far end moves from frame to frame no more than the far
     end of the same arm held free (a laid arm that jumped from side to side would move far more)."""
+    from handmvnet.synth import scene as S
     from handmvnet.synth.anatomy import pose_forearm
     from handmvnet.synth.compose import _static, hand_scale
     from handmvnet.synth.sequence import frame_scene
@@ -151,7 +152,8 @@ def test_the_arm_on_the_table_moves_with_the_hand():
             if seq["table"] is None:
                 break
             rot = seq["trajectory"].at(seq["trajectory"].start + k / 30.0)[1]
-            free = pose_forearm(rest, seq["bend"], rot, joints[0], hand_scale(g, joints), g.config.side)
+            bend = S.following_bend(rot, seq["rotation0"], seq["bend"], g.config.side)
+            free = pose_forearm(rest, bend, rot, joints[0], hand_scale(g, joints), g.config.side)
             laid = objects[1].vertices
             assert laid[:, 2].min() >= float(seq["table"].vertices[0, 2])
             laid_frames += not np.allclose(laid, free)
@@ -160,3 +162,38 @@ def test_the_arm_on_the_table_moves_with_the_hand():
             assert np.linalg.norm(l1 - l0) <= np.linalg.norm(f1 - f0) + 0.02, f"sequence {s}"
     assert laid_frames > 60  # the arm did lie on the table in many frames
     g.renderer.close()
+
+
+def test_a_turning_hand_drags_its_forearm_part_of_the_way():
+    """Turning about the forearm's own axis (pronation) leaves the arm where it was; a turn across it
+    swings the arm by half as much, the wrist bending the rest within its range; a turn of up to 170°
+    moves the arm continuously and never further than the hand's turn would carry a rigid one."""
+    from handmvnet.geometry.rotations import rotvec_to_matrix
+    from handmvnet.synth import scene as S
+    from handmvnet.synth.anatomy import wrist_bend
+
+    def angle(u, v):
+        return float(np.degrees(np.arccos(np.clip(u @ v, -1.0, 1.0))))
+
+    rot0 = rotvec_to_matrix(np.array([0.3, -1.1, 0.4]))
+    for side in ("right", "left"):
+        bend0 = wrist_bend(0.3, -0.1)
+        a0 = S.forearm_axis(rot0, bend0, side)
+        twist = rotvec_to_matrix(a0 * 1.2) @ rot0  # 69° about the arm itself
+        untouched = S.forearm_axis(twist, S.following_bend(twist, rot0, bend0, side), side)
+        np.testing.assert_allclose(untouched, a0, atol=1e-9)
+        # a turn about the wrist's flexion axis: the wrist flexes 20° of it back (from its 17°)
+        mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
+        flexion_axis = rot0 @ mirror @ wrist_bend(0.0, -0.1) @ np.array([0.0, 0.0, 1.0])
+        swung = rotvec_to_matrix(flexion_axis * np.radians(40.0)) @ rot0
+        bend = S.following_bend(swung, rot0, bend0, side)
+        assert angle(S.forearm_axis(swung, bend, side), a0) == pytest.approx(20.0, abs=1e-6)
+        across = np.cross(a0, [0.0, 0.0, 1.0])
+        across /= np.linalg.norm(across)
+        previous = a0
+        for deg in np.arange(2.0, 170.1, 2.0):
+            r = rotvec_to_matrix(across * np.radians(deg)) @ rot0
+            a = S.forearm_axis(r, S.following_bend(r, rot0, bend0, side), side)
+            assert angle(a, previous) <= 2.0 + 1e-6  # continuous: no more than the turn's own step
+            assert angle(a, a0) <= deg + 1e-6
+            previous = a

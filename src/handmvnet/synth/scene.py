@@ -285,26 +285,71 @@ def choose_forearm_bend(rng: np.random.Generator, rotation: np.ndarray, wrist: n
     best, best_score = None, np.inf
     to_cams = camera_centres - wrist
     to_cams = to_cams / np.linalg.norm(to_cams, axis=1, keepdims=True)
-    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)  # see anatomy.pose_forearm
     for _ in range(tries):
         bend = wrist_bend(*sample_wrist_bend(rng))
-        axis = rotation @ mirror @ bend @ np.array([-1.0, 0.0, 0.0])  # elbow-wards
+        axis = forearm_axis(rotation, bend, side)  # elbow-wards
         score = float(np.max(to_cams @ axis)) + 0.5 * max(float(axis[2]), 0.0)
         if score < best_score:
             best, best_score = bend, score
     return best
 
 
-def arm_heading(rotations: np.ndarray, bend: np.ndarray, side: str) -> np.ndarray | None:
+def forearm_axis(rotation: np.ndarray, bend: np.ndarray, side: str) -> np.ndarray:
+    """World direction(s) (..., 3) from the wrist towards the elbow of a hand with global ``rotation``
+    (..., 3, 3) and wrist ``bend`` (3, 3) or (..., 3, 3) (:func:`~handmvnet.synth.anatomy.pose_forearm`)."""
+    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
+    local = np.einsum("ij,...jk,k->...i", mirror, np.asarray(bend, np.float64), np.array([-1.0, 0.0, 0.0]))
+    return np.einsum("...ij,...j->...i", np.asarray(rotation, np.float64), local)
+
+
+#: A moving hand's forearm takes this share of the hand's swing away from the direction it had at the
+#: sequence's start; the wrist bends to take the rest (:func:`following_bend`).
+ARM_SHARE = 0.5
+#: The most the wrist turns the forearm back towards that direction (radians): with the drawn bend's
+#: own ≤ 0.6 rad flexion and ≤ 0.35 deviation the arm stays well within 90° of the hand's axis.
+WRIST_TAKES = 0.8
+#: The wrist's range while it moves: flexion (negative = extension) and deviation, radians (about
+#: 70 % of the active range, 80° flexion, 70° extension, 20° radial and 30° ulnar deviation).
+WRIST_RANGE = ((-0.9, 1.0), (-0.3, 0.45))
+
+
+def following_bend(rotation: np.ndarray, rotation0: np.ndarray, bend0: np.ndarray, side: str,
+                   share: float = ARM_SHARE) -> np.ndarray:
+    """The wrist bend (3, 3) of a moving hand at global ``rotation`` (3, 3) whose forearm had the bend
+    ``bend0`` (3, 3) at ``rotation0``. A hand that turns drags its forearm only part of the way: a
+    real arm turns about its own axis (pronation) at no cost to its direction, and the wrist flexes and
+    deviates before the elbow and shoulder move. So the forearm swings by ``share`` of the angle the
+    hand's turn would swing it by (at most :data:`WRIST_TAKES` less), the wrist bends the rest within
+    :data:`WRIST_RANGE`, and beyond that range the arm goes with the hand. Continuous in ``rotation``
+    but where the hand has turned its rigidly carried forearm right round (180°)."""
+    from ..geometry.rotations import rotvec_to_matrix
+    from .anatomy import wrist_bend
+
+    a0, a = forearm_axis(rotation0, bend0, side), forearm_axis(rotation, bend0, side)
+    axis = np.cross(a, a0)
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-9:
+        return np.asarray(bend0, np.float64)
+    back = min((1.0 - share) * float(np.arctan2(sin, a @ a0)), WRIST_TAKES)
+    target = rotvec_to_matrix(axis / sin * back) @ a
+    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
+    u = mirror @ np.asarray(rotation, np.float64).T @ target  # = bend @ (−1, 0, 0), template frame
+    flexion = float(np.arcsin(np.clip(u[1], -1.0, 1.0)))
+    deviation = float(np.arctan2(u[2], -u[0]))
+    return wrist_bend(float(np.clip(flexion, *WRIST_RANGE[0])), float(np.clip(deviation, *WRIST_RANGE[1])))
+
+
+def arm_heading(axes: np.ndarray, away: np.ndarray) -> np.ndarray:
     """The horizontal direction (3,) the arm of a moving hand runs in where it lies on a table
     (:func:`~handmvnet.synth.anatomy.rest_on_plane`'s ``heading``): the mean horizontal part of the
-    forearm's direction over the hand's global ``rotations`` (T, 3, 3) with the wrist ``bend`` (3, 3).
-    None when those cancel out (the arm's own direction is used then)."""
-    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)  # see anatomy.pose_forearm
-    axes = np.asarray(rotations, np.float64) @ (mirror @ np.asarray(bend) @ np.array([-1.0, 0.0, 0.0]))
-    mean = axes[:, :2].mean(0)
+    forearm's directions ``axes`` (T, 3) (:func:`forearm_axis`) over the sequence; ``away`` (3,), the
+    horizontal direction from the cameras to the hand (where the body is), for an arm that points
+    straight down throughout."""
+    mean = np.asarray(axes, np.float64)[:, :2].mean(0)
     if np.linalg.norm(mean) < 0.05:
-        return None
+        mean = np.asarray(away, np.float64)[:2]
+        if np.linalg.norm(mean) < 1e-6:
+            mean = np.array([1.0, 0.0])
     return np.array([*(mean / np.linalg.norm(mean)), 0.0])
 
 

@@ -11,8 +11,11 @@ is splined as a quaternion (signs kept continuous, normalised after evaluation),
 at most :attr:`MotionSettings.slow_turn` (``fast_turn`` in a fast gap) from the previous one.
 
 Everything else in a sequence is static: the rig (a random rig is drawn once per sequence), the
-lights, the skin, the support surface, each camera's background, exposure and white balance. Only the
-sensor noise, blur and JPEG quality change from frame to frame. Both styles move the same way; the
+lights, the skin, the support surface, each camera's background, exposure and white balance, and the
+heading the forearm runs on in where it lies on the table (:func:`~handmvnet.synth.scene.arm_heading`;
+an arm's own horizontal direction swings round as it passes pointing straight down, and laid along
+it the arm would jump from side to side). Only the sensor noise, blur and JPEG quality change from
+frame to frame. Both styles move the same way; the
 scene is the style's (:mod:`handmvnet.synth.classic` or :mod:`handmvnet.synth.compose`), without
 objects that would have to move with the hand.
 
@@ -231,8 +234,10 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
                                      rig.camera_centres(), cfg.side)
         # one direction for the arm on the table through the sequence: the arm's own swings round when
         # it points down into the table, and the laid arm would jump from side to side
-        heading = S.arm_heading(traj.at(np.linspace(traj.start, traj.start + duration, 33))[1], bend,
-                                cfg.side)
+        rots = traj.at(np.linspace(traj.start, traj.start + duration, 33))[1]
+        heading = S.arm_heading(np.stack([S.forearm_axis(r, S.following_bend(r, rot0, bend, cfg.side),
+                                                         cfg.side) for r in rots]),
+                                centre0 - rig.camera_centres().mean(0))
     sleeve = S.sample_sleeve(rng, cfg.sleeve_probability) if realistic else None
     # the support surface sits under the lowest point the hand reaches during the sequence
     lowest = float(_hand_at(gen, {"trajectory": traj}, np.linspace(traj.start, traj.start + duration, 9)
@@ -252,8 +257,8 @@ def _sequence(gen: Any, s: int) -> dict[str, Any]:
     if len(cache) >= 2:  # frames arrive roughly in order: keep the current and the previous sequence
         cache.pop(next(iter(cache)))
     cache[s] = {"rig": rig, "trajectory": traj, "lighting": lighting, "skin": skin, "table": table,
-                "bend": bend, "arm_heading": heading, "sleeve": sleeve, "backgrounds": backgrounds,
-                "cameras": cameras}
+                "rotation0": rot0, "bend": bend, "arm_heading": heading, "sleeve": sleeve,
+                "backgrounds": backgrounds, "cameras": cameras}
     return cache[s]
 
 
@@ -274,8 +279,11 @@ def frame_scene(gen: Any, index: int
     rotation = seq["trajectory"].at(t)[1]
     rng = np.random.default_rng([cfg.seed, SEQ, s, k])
     if cfg.style == "realistic":
+        from . import scene as S
+
+        bend = S.following_bend(rotation, seq["rotation0"], seq["bend"], cfg.side)
         objects, _ = compose_scene(gen, rng, seq["rig"], verts, joints, rotation, palm,
-                                   lighting=seq["lighting"], skin=seq["skin"], bend=seq["bend"],
+                                   lighting=seq["lighting"], skin=seq["skin"], bend=bend,
                                    table=seq["table"] or False, occluders=False, sleeve=seq["sleeve"],
                                    arm_heading=seq["arm_heading"])
     else:
