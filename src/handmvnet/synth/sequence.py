@@ -10,6 +10,9 @@ values, so every interpolated angle stays inside the joint limits the key poses 
 is splined as a quaternion (signs kept continuous, normalised after evaluation), with each key turned
 at most :attr:`MotionSettings.slow_turn` (``fast_turn`` in a fast gap) from the previous one.
 
+In the realistic style the forearm follows the hand's turns only half the way, the wrist flexing and
+deviating to take the rest (:func:`~handmvnet.synth.scene.following_bend`).
+
 Everything else in a sequence is static: the rig (a random rig is drawn once per sequence), the
 lights, the skin, the support surface, each camera's background, exposure and white balance, and the
 heading the forearm runs on in where it lies on the table (:func:`~handmvnet.synth.scene.arm_heading`;
