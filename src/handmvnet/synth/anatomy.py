@@ -216,13 +216,14 @@ def rest_on_plane(arm: np.ndarray, height: float, gap: float = 0.002,
         return v.copy()
     k = int(below[0])  # the first section that would touch; the elbow is at the one before
     axis = centres[k] - centres[k - 1]
+    horizontal = np.array([1.0, 1.0, 0.0])
     if heading is not None:
         # the direction of the straight part past the wrist bend: the local one changes abruptly where
         # the first touching section moves from inside the bend to beyond it
         a = _unit(centres[-1] - centres[-2])
-        d = _unit(HEADING_PULL * a * np.array([1.0, 1.0, 0.0]) + _unit(heading * np.array([1.0, 1.0, 0.0])))
+        d = _unit(HEADING_PULL * a * horizontal + _unit(np.asarray(heading, np.float64) * horizontal))
     else:
-        flat = axis * np.array([1.0, 1.0, 0.0])
+        flat = axis * horizontal
         if np.linalg.norm(flat) < 1e-6 * np.linalg.norm(axis):  # straight down: no direction to run in
             return v.copy()
         a, d = axis / np.linalg.norm(axis), flat / np.linalg.norm(flat)

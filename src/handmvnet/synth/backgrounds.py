@@ -176,16 +176,13 @@ def _hang(rng: np.random.Generator, room: np.ndarray, picture: np.ndarray, horiz
              _muted_colour(rng, 0.3, (0.3, 0.9)))
     x0 = int(rng.uniform(-0.15 * width, w - 0.85 * width))
     y0 = int(rng.uniform(0.02 * h, max(horizon * h - height, 0.02 * h + 1)))
-    # the frame, then the picture inside it, each clipped to the view
-    for (ax, ay, bx, by), fill in (((x0 - border, y0 - border, x0 + width + border, y0 + height + border),
-                                    None), ((x0, y0, x0 + width, y0 + height), crop)):
-        cx0, cy0, cx1, cy1 = max(ax, 0), max(ay, 0), min(bx, w), min(by, h)
-        if cx1 <= cx0 or cy1 <= cy0:
-            return
-        if fill is None:
-            room[cy0:cy1, cx0:cx1] = (np.clip(frame, 0, 1) * 255 + 0.5).astype(np.uint8)
-        else:
-            room[cy0:cy1, cx0:cx1] = fill[cy0 - ay:cy1 - ay, cx0 - ax:cx1 - ax]
+    framed = cv2.copyMakeBorder(crop, border, border, border, border, cv2.BORDER_CONSTANT,
+                                value=[int(c) for c in np.clip(frame, 0, 1) * 255 + 0.5])
+    x0, y0 = x0 - border, y0 - border  # its top-left corner, which may lie outside the view
+    cx0, cy0 = max(x0, 0), max(y0, 0)
+    cx1, cy1 = min(x0 + framed.shape[1], w), min(y0 + framed.shape[0], h)
+    if cx1 > cx0 and cy1 > cy0:
+        room[cy0:cy1, cx0:cx1] = framed[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
 
 
 def _furniture(rng: np.random.Generator, img: np.ndarray, horizon: int, lab: bool) -> None:

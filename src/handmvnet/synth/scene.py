@@ -294,11 +294,17 @@ def choose_forearm_bend(rng: np.random.Generator, rotation: np.ndarray, wrist: n
     return best
 
 
+def _arm_mirror(side: str) -> np.ndarray:
+    """(3, 3): the mirror that makes the right template's forearm a left one (x → −x, as
+    :func:`~handmvnet.synth.anatomy.pose_forearm` does), or the identity."""
+    return np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
+
+
 def forearm_axis(rotation: np.ndarray, bend: np.ndarray, side: str) -> np.ndarray:
     """World direction(s) (..., 3) from the wrist towards the elbow of a hand with global ``rotation``
     (..., 3, 3) and wrist ``bend`` (3, 3) or (..., 3, 3) (:func:`~handmvnet.synth.anatomy.pose_forearm`)."""
-    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
-    local = np.einsum("ij,...jk,k->...i", mirror, np.asarray(bend, np.float64), np.array([-1.0, 0.0, 0.0]))
+    local = np.einsum("ij,...jk,k->...i", _arm_mirror(side), np.asarray(bend, np.float64),
+                      np.array([-1.0, 0.0, 0.0]))
     return np.einsum("...ij,...j->...i", np.asarray(rotation, np.float64), local)
 
 
@@ -318,10 +324,10 @@ def following_bend(rotation: np.ndarray, rotation0: np.ndarray, bend0: np.ndarra
     """The wrist bend (3, 3) of a moving hand at global ``rotation`` (3, 3) whose forearm had the bend
     ``bend0`` (3, 3) at ``rotation0``. A hand that turns drags its forearm only part of the way: a
     real arm turns about its own axis (pronation) at no cost to its direction, and the wrist flexes and
-    deviates before the elbow and shoulder move. So the forearm swings by ``share`` of the angle the
-    hand's turn would swing it by (at most :data:`WRIST_TAKES` less), the wrist bends the rest within
-    :data:`WRIST_RANGE`, and beyond that range the arm goes with the hand. Continuous in ``rotation``
-    but where the hand has turned its rigidly carried forearm right round (180°)."""
+    deviates before the elbow and shoulder move. Of the angle the hand's turn would swing a rigidly
+    carried forearm by, the wrist takes back (1 − ``share``), at most :data:`WRIST_TAKES` and within
+    :data:`WRIST_RANGE`; the forearm swings the rest. Continuous in ``rotation`` but where the hand has
+    turned its rigidly carried forearm right round (180°)."""
     from ..geometry.rotations import rotvec_to_matrix
     from .anatomy import wrist_bend
 
@@ -332,8 +338,7 @@ def following_bend(rotation: np.ndarray, rotation0: np.ndarray, bend0: np.ndarra
         return np.asarray(bend0, np.float64)
     back = min((1.0 - share) * float(np.arctan2(sin, a @ a0)), WRIST_TAKES)
     target = rotvec_to_matrix(axis / sin * back) @ a
-    mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
-    u = mirror @ np.asarray(rotation, np.float64).T @ target  # = bend @ (−1, 0, 0), template frame
+    u = _arm_mirror(side) @ np.asarray(rotation, np.float64).T @ target  # = bend @ (−1, 0, 0), template
     flexion = float(np.arcsin(np.clip(u[1], -1.0, 1.0)))
     deviation = float(np.arctan2(u[2], -u[0]))
     return wrist_bend(float(np.clip(flexion, *WRIST_RANGE[0])), float(np.clip(deviation, *WRIST_RANGE[1])))
