@@ -200,7 +200,8 @@ def test_ambient_occlusion_darkens_the_table_under_the_hand(gen):
     assert table.ao[d < 0.02].mean() < 0.85  # right under the hand
     arm = objects[1].vertices[:, :2]
     d_arm = np.linalg.norm(table.vertices[:, None, :2] - arm[None], axis=-1).min(1)
-    np.testing.assert_allclose(table.ao[(d > 0.8) & (d_arm > 0.3)], 1.0, atol=1e-3)  # far away: open sky
+    # far away: open sky (an arm 0.3 m off still covers about a thousandth of it)
+    np.testing.assert_allclose(table.ao[(d > 0.8) & (d_arm > 0.3)], 1.0, atol=3e-3)
     hand = objects[0]
     assert 0.3 <= hand.ao.min() < 0.8 and hand.ao.max() > 0.95
 

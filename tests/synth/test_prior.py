@@ -89,4 +89,20 @@ def test_camera_facing_orientation(prior):
     assert 0.62 < np.mean(palm > 0) < 0.78  # palms towards the cameras 70 % of the time, backs 30 %
     assert np.abs(palm).min() >= np.cos(np.deg2rad(80.0)) - 1e-9  # never edge-on beyond 80°
     assert np.median(np.abs(palm)) > np.cos(np.deg2rad(35.0))  # concentrated near facing
-    assert np.mean(distal[:, 2] >= -0.2) > 0.95  # fingers rarely point down
+    down = np.mean(distal[:, 2] < -0.2)
+    assert 0.06 < down < 0.3  # fingers point down in some hands (reaching down), not in most
+    assert np.mean(distal @ towards > 0.7) < 0.03  # and hardly ever straight at the cameras
+
+
+def test_fingers_point_down_only_in_hands_reaching_down(prior):
+    towards = np.array([0.3, -0.5, 0.8])
+    towards /= np.linalg.norm(towards)
+
+    def down_share(probability):
+        rng = np.random.default_rng(6)
+        rots = [camera_facing_rotation(rng, prior.axes, towards, down_probability=probability)
+                for _ in range(300)]
+        return np.mean([(r @ prior.axes["distal"])[2] < -0.2 for r in rots])
+
+    assert down_share(0.0) < 0.03  # without reaching, the fingers keep above -0.2 of the up
+    assert down_share(1.0) > down_share(0.0) + 0.2

@@ -18,9 +18,10 @@ anatomical axes, radians, positive flexion curls towards the palm). A pose is dr
    (the index tip; the index/middle tip midpoint; the radial side of the index middle phalanx) is kept,
    by batched forward kinematics of the hand's own skeleton.
 4. **Orientation** (:func:`camera_facing_rotation`): the palm turns towards the cameras in 70 % of the
-   hands and the back of the hand in 30 %, within an angle drawn half-normally (σ = 35°, at most 80°)
-   of the direction to the cameras, and the fingers point sideways or up rather than down (a hand
-   hanging fingers-down in front of a rig is rare) and not straight at the cameras (a foreshortened hand).
+   hands and the back of the hand in 30 %, within an angle drawn half-normally (σ = 45°, at most 80°)
+   of the direction to the cameras, and the fingers point not straight at the cameras (a foreshortened
+   hand). In 65 % of the hands they also point sideways or up rather than down; the other 35 % may point
+   down, as a hand reaching down to grasp something on a table or lifting it from above does.
 
 Every angle is clipped to :data:`~handmvnet.synth.poses.LIMITS` (and the per-finger maxima). No data set
 is used: the ranges are those of hand anatomy texts, the weights a guess at what desk captures show.
@@ -38,6 +39,8 @@ from . import poses as P
 GESTURES = ("relaxed", "open", "spread", "fist", "point", "peace", "thumbs_up", "claw", "power",
             "pinch", "tripod", "ok", "lateral")
 GESTURE_WEIGHTS = (0.2, 0.1, 0.06, 0.07, 0.07, 0.04, 0.03, 0.05, 0.08, 0.12, 0.06, 0.05, 0.07)
+#: How often a hand's fingers may point down (a hand reaching down to grasp; step 4).
+DOWN_PROBABILITY = 0.35
 #: Per finger (index, middle, ring, little): the largest MCP and PIP flexion (radians).
 MCP_MAX = {"index": 1.45, "middle": 1.55, "ring": 1.6, "little": 1.65}
 PIP_MAX = {"index": 1.75, "middle": 1.85, "ring": 1.85, "little": 1.8}
@@ -190,15 +193,16 @@ def clip_to_limits(angles: np.ndarray) -> np.ndarray:
 
 def camera_facing_rotation(rng: np.random.Generator, axes: dict[str, np.ndarray], towards: np.ndarray,
                            up: np.ndarray | None = None, back_probability: float = 0.3,
-                           sigma: float = np.deg2rad(35.0), max_angle: float = np.deg2rad(80.0),
-                           tries: int = 8) -> np.ndarray:
+                           sigma: float = np.deg2rad(45.0), max_angle: float = np.deg2rad(80.0),
+                           tries: int = 8, down_probability: float = DOWN_PROBABILITY) -> np.ndarray:
     """A global rotation (3, 3) of the hand (see the module docstring, step 4).
 
     ``axes`` the model's anatomical axes (``palm_normal``, ``distal``), ``towards`` (3,) the mean
     direction from the hand to the cameras, ``up`` (3,) the scene's up (default +z). The palm (or, with
     ``back_probability``, the back) turns to within a half-normal angle (``sigma``, at most
     ``max_angle``) of ``towards``; of ``tries`` spins about it, the first whose fingers point neither
-    down (distal · up ≥ −0.2) nor at the cameras (distal · towards ≤ 0.7) is kept (else the last).
+    down (distal · up ≥ −0.2; a hand reaching down, with ``down_probability``, may) nor at the cameras
+    (distal · towards ≤ 0.7) is kept (else the last).
     """
     up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, np.float64)
     t = np.asarray(towards, np.float64)
@@ -209,10 +213,11 @@ def camera_facing_rotation(rng: np.random.Generator, axes: dict[str, np.ndarray]
     perp /= np.linalg.norm(perp)
     want = side * (np.cos(angle) * t + np.sin(angle) * perp)
     align = P.rotation_between(axes["palm_normal"], want)
+    lowest = -1.0 if rng.random() < down_probability else -0.2
     rot = align
     for _ in range(tries):
         rot = P.rodrigues(want, rng.uniform(-np.pi, np.pi)) @ align
         distal = rot @ np.asarray(axes["distal"], np.float64)
-        if distal @ up >= -0.2 and distal @ t <= 0.7:
+        if distal @ up >= lowest and distal @ t <= 0.7:
             break
     return rot

@@ -276,7 +276,8 @@ def sample_wrist_bend(rng: np.random.Generator) -> tuple[float, float]:
 def choose_forearm_bend(rng: np.random.Generator, rotation: np.ndarray, wrist: np.ndarray,
                         camera_centres: np.ndarray, side: str, tries: int = 6) -> np.ndarray:
     """The wrist bend (3, 3) of the best of ``tries`` random bends: the forearm should not point at a
-    camera (it would hide the hand from it) and should not point up (arms come from below / the side).
+    camera (it would hide the hand from it) and should point up as little as the hand allows (arms come
+    from below or the side, and from above only to a hand reaching down).
 
     ``rotation`` (3, 3) the hand's global rotation, ``wrist`` (3,) and ``camera_centres`` (V, 3) world.
     """
