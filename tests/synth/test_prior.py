@@ -88,7 +88,8 @@ def test_camera_facing_orientation(prior):
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
     assert 0.62 < np.mean(palm > 0) < 0.78  # palms towards the cameras 70 % of the time, backs 30 %
     assert np.abs(palm).min() >= np.cos(np.deg2rad(80.0)) - 1e-9  # never edge-on beyond 80°
-    assert np.median(np.abs(palm)) > np.cos(np.deg2rad(35.0))  # concentrated near facing
+    # concentrated near facing (half-normal σ 45°: median angle about 30°), but not within 25° mostly
+    assert np.cos(np.deg2rad(35.0)) < np.median(np.abs(palm)) < np.cos(np.deg2rad(25.0))
     down = np.mean(distal[:, 2] < -0.2)
     assert 0.06 < down < 0.3  # fingers point down in some hands (reaching down), not in most
     assert np.mean(distal @ towards > 0.7) < 0.03  # and hardly ever straight at the cameras

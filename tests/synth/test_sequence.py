@@ -183,8 +183,7 @@ def test_a_turning_hand_drags_its_forearm_part_of_the_way():
         untouched = S.forearm_axis(twist, S.following_bend(twist, rot0, bend0, side), side)
         np.testing.assert_allclose(untouched, a0, atol=1e-9)
         # a turn about the wrist's flexion axis: the wrist flexes 20° of it back (from its 17°)
-        mirror = np.diag([-1.0, 1.0, 1.0]) if side == "left" else np.eye(3)
-        flexion_axis = rot0 @ mirror @ wrist_bend(0.0, -0.1) @ np.array([0.0, 0.0, 1.0])
+        flexion_axis = rot0 @ S._arm_mirror(side) @ wrist_bend(0.0, -0.1) @ np.array([0.0, 0.0, 1.0])
         swung = rotvec_to_matrix(flexion_axis * np.radians(40.0)) @ rot0
         bend = S.following_bend(swung, rot0, bend0, side)
         assert angle(S.forearm_axis(swung, bend, side), a0) == pytest.approx(20.0, abs=1e-6)

@@ -214,10 +214,11 @@ def camera_facing_rotation(rng: np.random.Generator, axes: dict[str, np.ndarray]
     want = side * (np.cos(angle) * t + np.sin(angle) * perp)
     align = P.rotation_between(axes["palm_normal"], want)
     lowest = -1.0 if rng.random() < down_probability else -0.2
+    distal0 = np.asarray(axes["distal"], np.float64)
     rot = align
     for _ in range(tries):
         rot = P.rodrigues(want, rng.uniform(-np.pi, np.pi)) @ align
-        distal = rot @ np.asarray(axes["distal"], np.float64)
+        distal = rot @ distal0
         if distal @ up >= lowest and distal @ t <= 0.7:
             break
     return rot
