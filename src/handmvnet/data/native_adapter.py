@@ -68,18 +68,21 @@ def rebase_native(raw: dict[str, Any]) -> dict[str, Any]:
         out["boxes"] = np.asarray(raw["boxes"], np.float32)
     if "vertices_world" in raw:
         out["vertices_ref"] = transform_points(ref_from_world, raw["vertices_world"]).astype(np.float32)
+    if "masks" in raw:
+        out["masks"] = list(raw["masks"])
     return out
 
 
 class NativeMultiView(MultiViewDataset):
-    """Samples of one split of a native dataset (``split=None``: all samples)."""
+    """Samples of one split of a native dataset (``split=None``: all samples). ``masks``: also read the
+    hand masks (``mask_<v>.png``; a sample without them is an error)."""
 
     format_name = "native"
 
     def __init__(self, root: str | Path, split: str | None = "train",
-                 views: Sequence[int | str] | None = None, transform: Any = None):
+                 views: Sequence[int | str] | None = None, transform: Any = None, masks: bool = False):
         super().__init__(views, transform)
-        self.root, self.split = Path(root), split
+        self.root, self.split, self.masks = Path(root), split, bool(masks)
         self.meta = native.read_meta(self.root)
         available = set(native.list_samples(self.root))
         if (self.root / "splits.json").is_file() and split is not None:
@@ -107,4 +110,9 @@ class NativeMultiView(MultiViewDataset):
         return [folder / "labels.npz", *imgs]
 
     def load_raw(self, index: int, decode: bool = True) -> dict[str, Any]:
-        return rebase_native(native.read_sample(self.root, self.ids[index], decode=decode, masks=False))
+        raw = native.read_sample(self.root, self.ids[index], decode=decode, masks=self.masks and decode)
+        if self.masks and decode and "masks" not in raw:
+            raise DatasetError("no hand masks (mask_<v>.png) in this sample: render it with masks (handmvnet "
+                               "synth without --no-masks) or turn data.context_swap off",
+                               self.root / "samples" / self.ids[index])
+        return rebase_native(raw)

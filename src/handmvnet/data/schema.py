@@ -26,6 +26,8 @@ optional:
 ``view_names``     list of V str            camera serials / names
 ``joints_seen``    (V, J) float32           1 = not hidden behind an object or the hand (sources that
                                             know it: native / synthetic); never used by the losses
+``masks``          list of V (H, W) uint8   the hand's visible pixels (nonzero; native datasets read with
+                                            ``masks=True``, for :mod:`handmvnet.training.context`)
 =================  =======================  ===========================================================
 
 The global rotation in ``mano_pose`` (its first 3 numbers) is expressed in the view-0 camera frame.
@@ -46,7 +48,8 @@ Transformed sample (``MultiViewTransform`` output; torch tensors; what the train
 ``root_ref``       (3,) float32             the wrist, view-0 frame
 ``view_mask``      (V,) bool                False for padding views (fixed V for batching)
 ``key``            str
-optional: ``vertices_ref`` (N, 3), ``mano_pose`` (48,), ``mano_betas`` (10,); in training with view
+optional: ``vertices_ref`` (N, 3), ``mano_pose`` (48,), ``mano_betas`` (10,); ``hand_masks`` (V, S, S)
+uint8, the raw ``masks`` cropped as the images (taken out again by the context swap); in training with view
 dropout ``fusion_mask`` (V,) bool, the views the fusion sees (:mod:`handmvnet.training.views`)
 =================  =======================  ===========================================================
 
@@ -68,7 +71,7 @@ from ..skeleton import NUM_JOINTS
 #: Per-view keys of a raw sample (indexed together by view selection).
 PER_VIEW_KEYS: tuple[str, ...] = (
     "images", "intrinsics", "dist", "cam_from_ref", "joints_2d", "joints_vis", "boxes", "view_names",
-    "image_paths", "joints_seen",
+    "image_paths", "joints_seen", "masks",
 )  # fmt: skip
 
 #: Keys every raw sample must have.

@@ -72,6 +72,23 @@ class ViewDropout:
 
 
 @dataclass
+class ContextSwap:
+    """Training views shown in front of another scene, so that a model cannot lean on its renders' scene.
+
+    With probability ``prob`` per training view, the pixels of the crop outside the view's hand mask
+    (the native format's ``mask_<v>.png``: the hand's visible pixels) are replaced by a patch of one of
+    ``bank`` backgrounds of the synthetic generator's realistic style (procedural rooms and the free
+    photographs, :func:`handmvnet.synth.backgrounds.realistic_background`), so the arm, the held object,
+    the shadows and the table go with the scene. Drawn from ``(trainer.seed, epoch, index)`` on top of
+    the (cached) crops, like view dropout; see :mod:`handmvnet.training.context`. Needs a dataset with
+    hand masks (``format: native`` rendered with masks, ``handmvnet synth``'s default).
+    """
+
+    prob: float = 0.0
+    bank: int = 64
+
+
+@dataclass
 class DataConfig:
     """Which dataset to read and how to batch it.
 
@@ -86,7 +103,8 @@ class DataConfig:
     their first epoch (about 0.3 MB per 4-view sample of 64 px crops; held by each loader worker):
     without augmentation a sample's crops and heatmaps are the same in every epoch, so later epochs
     skip decoding and cropping; needs ``augment: false`` and no ``view_dropout.random_reference``
-    (view dropout's masks are still drawn for every epoch).
+    (view dropout's masks are still drawn for every epoch). ``context_swap`` puts training views in
+    front of other scenes (:class:`ContextSwap`; off by default).
     """
 
     format: str = "native"
@@ -105,6 +123,7 @@ class DataConfig:
     augmentation: Augmentation = field(default_factory=Augmentation.default_train)
     view_dropout: ViewDropout = field(default_factory=ViewDropout)
     cache: bool = False
+    context_swap: ContextSwap = field(default_factory=ContextSwap)
 
 
 @dataclass
@@ -259,6 +278,14 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
         raise ConfigError("'data.cache' keeps each transformed training sample for every epoch, so the "
                           "transform must draw nothing: set 'data.augment: false' and no "
                           "'data.view_dropout.random_reference'", source)
+    cs = cfg.data.context_swap
+    if not 0.0 <= cs.prob <= 1.0:
+        raise ConfigError(f"'data.context_swap.prob' must be in [0, 1], got {cs.prob}", source)
+    if cs.bank < 1:
+        raise ConfigError(f"'data.context_swap.bank' must be at least 1, got {cs.bank}", source)
+    if cs.prob > 0 and cfg.data.format != "native":
+        raise ConfigError("'data.context_swap' needs the hand masks of the native format (handmvnet synth "
+                          f"stores them), not format {cfg.data.format!r}", source)
     check_schedule(cfg.schedule, cfg.trainer, source)
     if check_paths:
         if cfg.data.root is None:

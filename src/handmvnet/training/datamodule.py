@@ -36,6 +36,7 @@ from ..data.registry import adapter_options, build_dataset
 from ..data.schema import num_views
 from ..data.transforms import MultiViewTransform, collate_multiview
 from .config import DataConfig
+from .context import ContextSwapper
 from .views import ViewDropoutTransform
 
 
@@ -111,10 +112,14 @@ class SeededSplit(Dataset):
     made it), for a transform that draws nothing (no augmentation; see ``DataConfig.cache``). A
     :class:`ViewDropoutTransform`'s masks are then drawn anew for every epoch on the cached sample, with
     the same draws as without the cache.
+
+    ``context``: a :class:`~handmvnet.training.context.ContextSwapper` applied to every transformed
+    sample (cached or not) with its own stream ``default_rng([seed, epoch, index, 1])``.
     """
 
-    def __init__(self, dataset: Dataset, transform: Any = None, seed: int = 0, cache: bool = False):
-        self.dataset, self.transform, self.seed = dataset, transform, int(seed)
+    def __init__(self, dataset: Dataset, transform: Any = None, seed: int = 0, cache: bool = False,
+                 context: Any = None):
+        self.dataset, self.transform, self.seed, self.context = dataset, transform, int(seed), context
         self._cache: dict[int, tuple[int, Any]] | None = {} if cache and transform is not None else None
         # with a cache: the transform that is cached, and the view dropout drawn on top of it per epoch
         self._dropout = transform if isinstance(transform, ViewDropoutTransform) else None
@@ -131,11 +136,15 @@ class SeededSplit(Dataset):
         index, epoch = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (int(key), 0)
         rng = np.random.default_rng([self.seed, epoch, index])
         if self._cache is not None:
-            return self._cached(index, rng)
-        sample = self.dataset[index]
-        if self.transform is None:
-            return sample
-        return self.transform(sample, rng=rng)
+            out = self._cached(index, rng)
+        else:
+            out = self.dataset[index]
+            if self.transform is None:
+                return out
+            out = self.transform(out, rng=rng)
+        if self.context is not None:
+            out = self.context(out, np.random.default_rng([self.seed, epoch, index, 1]))
+        return out
 
     def _cached(self, index: int, rng: np.random.Generator) -> Any:
         hit = self._cache.get(index)
@@ -169,9 +178,12 @@ def build_transform(cfg: DataConfig, train: bool, spec: InputSpec
     return transform
 
 
-def build_split(cfg: DataConfig, split: str, transform: Any = None) -> Dataset:
-    """One split of the configured dataset (raw samples when ``transform`` is None)."""
+def build_split(cfg: DataConfig, split: str, transform: Any = None, masks: bool = False) -> Dataset:
+    """One split of the configured dataset (raw samples when ``transform`` is None); ``masks``: with the
+    hand masks (native format)."""
     kwargs = adapter_options(cfg.format, cfg.options)
+    if masks:
+        kwargs["masks"] = True
     if cfg.views is not None:
         kwargs["views"] = list(cfg.views)
     return build_dataset(cfg.format, cfg.root, split, transform=transform, **kwargs)
@@ -189,9 +201,14 @@ class HandDataModule(pl.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         if "train" not in self.datasets:
-            raw = _limit(build_split(self.cfg, self.cfg.train_split), self.cfg.limit_train_samples)
+            swap = self.cfg.context_swap.prob > 0
+            raw = _limit(build_split(self.cfg, self.cfg.train_split, masks=swap),
+                         self.cfg.limit_train_samples)
             transform = build_transform(self.cfg, True, self.spec)
-            self.datasets["train"] = SeededSplit(raw, transform, self.seed, cache=self.cfg.cache)
+            context = (ContextSwapper(self.cfg.context_swap, self.spec.normalization, self.seed)
+                       if swap else None)
+            self.datasets["train"] = SeededSplit(raw, transform, self.seed, cache=self.cfg.cache,
+                                                 context=context)
         elif not isinstance(self.datasets["train"], SeededSplit):
             self.datasets["train"] = SeededSplit(self.datasets["train"])
         if "val" not in self.datasets and self.cfg.val_split:
