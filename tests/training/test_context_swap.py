@@ -138,6 +138,7 @@ def test_training_with_the_swap_resumes_exactly_and_differs_from_training_withou
     for k in a:
         assert torch.equal(a[k], b[k]), k
     fit(resume_spec(synth, tmp_path / "plain"))
-    plain = torch.load(tmp_path / "plain" / "run" / "checkpoints" / "last.pt", weights_only=True)["state_dict"]
+    last = tmp_path / "plain" / "run" / "checkpoints" / "last.pt"
+    plain = torch.load(last, weights_only=True)["state_dict"]
     w = next(k for k in a if k.startswith("backbone."))
     assert not torch.equal(plain[w], a[w])  # the swapped crops reached the network

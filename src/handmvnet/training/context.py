@@ -57,7 +57,11 @@ class ContextSwapper:
         return self._bank
 
     def __call__(self, out: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-        """``out`` (a transformed sample with ``hand_masks``) with swapped views and no ``hand_masks``."""
+        """``out`` (a transformed sample with ``hand_masks``) with swapped views and no ``hand_masks``.
+
+        The swapped views are written into ``out["images"]`` in place:
+        :class:`~handmvnet.training.datamodule.SeededSplit` hands over a sample of its own (a fresh
+        transform, or its copy of the cached one)."""
         if "hand_masks" not in out:
             raise DatasetError("data.context_swap needs hand masks, and this sample has none",
                                out.get("key"))
@@ -70,7 +74,7 @@ class ContextSwapper:
         views = [i for i in range(len(masks)) if swap[i] and bool(real[i])]
         if not views:
             return out
-        images = out["images"].clone()
+        images = out["images"]
         s = images.shape[-1]
         bank = self.bank()
         patches = []
@@ -89,5 +93,4 @@ class ContextSwapper:
             hand = cv2.GaussianBlur(masks[i].numpy().astype(np.float32) / 255.0, (3, 3), 0)
             alpha = torch.from_numpy(hand)[None].to(images.dtype)
             images[i] = alpha * images[i] + (1 - alpha) * backgrounds[k]
-        out["images"] = images
         return out
