@@ -367,3 +367,29 @@ def test_joint_visibility_rule():
     vis = joint_visibility(uv, z, ids, depth, tol)
     assert vis[:9].tolist() == [True, False, False, True, False, True, False, False, True]
     assert not vis[9:].any()  # the middle of the image: background
+
+
+@pytest.mark.parametrize("style", ["classic", "realistic"])
+def test_object_masks_are_the_objects_beside_the_hand(tmp_path, style):
+    """objects_<v>.png: the visible pixels of the held (realistic) or floating (classic) objects, never the
+    hand's, and touching it in the views where an object is seen."""
+    cfg = SynthConfig(rig="mvhand", image_size=(160, 120), seed=5, image_format="png", style=style,
+                      occluder_probability=1.0, table_probability=0.0)
+    root = tmp_path / style
+    generate_dataset(cfg, root, 3, workers=1, progress=False)
+    seen = touching = 0
+    for sid in list_samples(root):
+        s = read_sample(root, sid)
+        assert len(s["object_masks"]) == len(s["masks"]) == 4
+        for hand, obj in zip(s["masks"], s["object_masks"]):
+            assert obj.shape == hand.shape and set(np.unique(obj)) <= {0, 255}
+            assert not ((hand > 0) & (obj > 0)).any()  # a pixel is the hand's or an object's
+            if (obj > 0).sum() >= 20:
+                seen += 1
+                near = cv2.dilate((hand > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                touching += int((near & (obj > 0)).any())
+    assert seen >= 3 and touching >= 0.6 * seen, (seen, touching)
+    generate_dataset(SynthConfig(rig="mvhand", image_size=(80, 60), seed=5, store_masks=False),
+                     tmp_path / "bare", 1, workers=1, progress=False)
+    bare = tmp_path / "bare" / "samples"
+    assert list(bare.glob("*/view_*")) and not list(bare.glob("*/mask_*")) + list(bare.glob("*/objects_*"))

@@ -8,6 +8,8 @@ Layout (the specification is in docs/DEVELOPING.md, the user guide in docs/nativ
     <root>/splits.json                {"train": [ids], "val": [ids], "test": [ids]}
     <root>/samples/<id>/view_<v>.jpg  (or .png) full-frame RGB of view v, v = 0..V-1
     <root>/samples/<id>/mask_<v>.png  optional hand mask (uint8, 255 = hand)
+    <root>/samples/<id>/objects_<v>.png  optional object mask (uint8, 255 = an object: held, standing or
+                                      floating in front of the hand)
     <root>/samples/<id>/labels.npz    joints_world (21, 3), joints_2d (V, 21, 2), joints_vis (V, 21), and
                                       optional intrinsics / dist / cam_from_world / image_size overriding
                                       rig.json, boxes (V, 4), vertices_world (N, 3), hand_side
@@ -216,8 +218,10 @@ def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bo
     ``image_size`` (V, 2) int [W, H], ``joints_world`` (21, 3) float32 metres, ``joints_2d`` (V, 21, 2)
     float32 px, ``joints_vis`` (V, 21) float32 (1 = visible), ``view_names`` (V str), ``hand_side``,
     ``key`` (the id); optional ``boxes`` (V, 4) float32 xyxy px, ``vertices_world`` (N, 3) float32,
-    ``masks`` (list of V uint8 (H, W), 255 = hand; when present and ``masks`` is set), ``depths`` (list of
-    V float32 (H, W) camera-frame z in metres, NaN = no surface; when present and ``depths`` is set).
+    ``masks`` (list of V uint8 (H, W), 255 = hand; when present and ``masks`` is set), ``object_masks``
+    (the same for the objects' pixels, ``objects_<v>.png``; when present and ``masks`` is set),
+    ``depths`` (list of V float32 (H, W) camera-frame z in metres, NaN = no surface; when present and
+    ``depths`` is set).
 
     Missing or corrupt files raise :class:`DatasetError` naming the file.
     """
@@ -272,6 +276,9 @@ def read_sample(root: str | Path, key: int | str, decode: bool = True, masks: bo
         mpaths = [folder / f"mask_{i}.png" for i in range(v)]
         if any(p.is_file() for p in mpaths):
             out["masks"] = [read_image(p)[..., 0] for p in mpaths]
+        opaths = [folder / f"objects_{i}.png" for i in range(v)]
+        if any(p.is_file() for p in opaths):
+            out["object_masks"] = [read_image(p)[..., 0] for p in opaths]
     if depths:
         dpaths = [folder / f"depth_{i}.png" for i in range(v)]
         if any(p.is_file() for p in dpaths):
@@ -386,7 +393,7 @@ class NativeWriter:
                      cameras: Mapping[str, np.ndarray] | None = None,
                      boxes: np.ndarray | None = None, vertices_world: np.ndarray | None = None,
                      masks: Sequence[np.ndarray] | None = None, depths: Sequence[np.ndarray] | None = None,
-                     hand_side: str | None = None,
+                     hand_side: str | None = None, object_masks: Sequence[np.ndarray] | None = None,
                      overwrite: bool = False) -> Path:
         """Write one sample atomically and return its folder.
 
@@ -396,6 +403,7 @@ class NativeWriter:
         ``intrinsics`` (V, 3, 3), ``dist`` (V, 5), ``cam_from_world`` (V, 4, 4) and optionally
         ``image_size`` (V, 2) [W, H] — required when the writer has no rig; ``boxes`` (V, 4) xyxy px;
         ``vertices_world`` (N, 3) metres; ``masks`` V (H, W) bool/uint8 hand masks (nonzero = hand);
+        ``object_masks`` V (H, W) bool/uint8 masks of the objects' visible pixels (nonzero = object);
         ``depths`` V (H, W) camera-frame z in metres (inf / NaN / ≤ 0 = no surface), stored as 16-bit
         millimetre PNGs.
         """
@@ -431,6 +439,8 @@ class NativeWriter:
             labels["hand_side"] = np.array(str(hand_side))
         if masks is not None and len(masks) != v:
             raise DatasetError(f"{len(masks)} masks for {v} views", final)
+        if object_masks is not None and len(object_masks) != v:
+            raise DatasetError(f"{len(object_masks)} object masks for {v} views", final)
         if depths is not None and len(depths) != v:
             raise DatasetError(f"{len(depths)} depth maps for {v} views", final)
 
@@ -442,12 +452,13 @@ class NativeWriter:
             for i, img in enumerate(images):
                 data, ext = _encode_image(img, self.image_format, self.jpeg_quality, final / f"view_{i}")
                 (tmp / f"view_{i}.{ext}").write_bytes(data)
-            for i, m in enumerate(masks or ()):
-                m8 = np.where(np.asarray(m) > 0, 255, 0).astype(np.uint8)
-                ok, buf = cv2.imencode(".png", m8, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-                if not ok:
-                    raise DatasetError("cannot encode mask", final / f"mask_{i}.png")
-                (tmp / f"mask_{i}.png").write_bytes(buf.tobytes())
+            for name, group in (("mask", masks), ("objects", object_masks)):
+                for i, m in enumerate(group or ()):
+                    m8 = np.where(np.asarray(m) > 0, 255, 0).astype(np.uint8)
+                    ok, buf = cv2.imencode(".png", m8, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                    if not ok:
+                        raise DatasetError("cannot encode mask", final / f"{name}_{i}.png")
+                    (tmp / f"{name}_{i}.png").write_bytes(buf.tobytes())
             for i, d in enumerate(depths or ()):
                 d = np.asarray(d, np.float64)
                 mm = np.where(np.isfinite(d) & (d > 0), np.clip(np.round(d * 1000.0), 1, 65535), 0)

@@ -68,8 +68,9 @@ def rebase_native(raw: dict[str, Any]) -> dict[str, Any]:
         out["boxes"] = np.asarray(raw["boxes"], np.float32)
     if "vertices_world" in raw:
         out["vertices_ref"] = transform_points(ref_from_world, raw["vertices_world"]).astype(np.float32)
-    if "masks" in raw:
-        out["masks"] = list(raw["masks"])
+    for key in ("masks", "object_masks"):
+        if key in raw:
+            out[key] = list(raw[key])
     return out
 
 

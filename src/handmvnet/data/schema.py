@@ -28,6 +28,7 @@ optional:
                                             know it: native / synthetic); never used by the losses
 ``masks``          list of V (H, W) uint8   the hand's visible pixels (nonzero; native datasets read with
                                             ``masks=True``, for :mod:`handmvnet.training.context`)
+``object_masks``   list of V (H, W) uint8   the objects' visible pixels (nonzero), read with ``masks``
 =================  =======================  ===========================================================
 
 The global rotation in ``mano_pose`` (its first 3 numbers) is expressed in the view-0 camera frame.
@@ -49,7 +50,8 @@ Transformed sample (``MultiViewTransform`` output; torch tensors; what the train
 ``view_mask``      (V,) bool                False for padding views (fixed V for batching)
 ``key``            str
 optional: ``vertices_ref`` (N, 3), ``mano_pose`` (48,), ``mano_betas`` (10,); ``hand_masks`` (V, S, S)
-uint8, the raw ``masks`` cropped as the images (taken out again by the context swap); in training with view
+uint8, the raw ``masks`` cropped as the images, and ``object_masks`` (V, S, S) uint8 likewise (both taken out
+again by the context swap); in training with view
 dropout ``fusion_mask`` (V,) bool, the views the fusion sees (:mod:`handmvnet.training.views`)
 =================  =======================  ===========================================================
 
@@ -71,7 +73,7 @@ from ..skeleton import NUM_JOINTS
 #: Per-view keys of a raw sample (indexed together by view selection).
 PER_VIEW_KEYS: tuple[str, ...] = (
     "images", "intrinsics", "dist", "cam_from_ref", "joints_2d", "joints_vis", "boxes", "view_names",
-    "image_paths", "joints_seen", "masks",
+    "image_paths", "joints_seen", "masks", "object_masks",
 )  # fmt: skip
 
 #: Keys every raw sample must have.

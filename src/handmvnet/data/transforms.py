@@ -224,14 +224,19 @@ class MultiViewTransform:
             if aug is not None:
                 crop = photometric(crop, aug, rng)
             crops_u8.append(crop)
-        masks = sample.get("masks")
-        for i, m in enumerate(masks or ()):
-            if np.shape(m)[:2] != np.shape(sample["images"][i])[:2]:
-                raise DatasetError(f"hand mask {i} is {np.shape(m)[1]}x{np.shape(m)[0]} px, its image "
-                                   f"{np.shape(sample['images'][i])[1]}x{np.shape(sample['images'][i])[0]}",
-                                   sample.get("key"))
-        hand_masks = None if masks is None else np.stack(
-            [crop_image(np.asarray(masks[i], np.uint8), boxes[i], s, pre=img_aff[i]) for i in range(v)])
+        cropped_masks = {}
+        for key, out_key, what in (("masks", "hand_masks", "hand mask"),
+                                   ("object_masks", "object_masks", "object mask")):
+            masks = sample.get(key)
+            if masks is None:
+                continue
+            for i, m in enumerate(masks):
+                if np.shape(m)[:2] != np.shape(sample["images"][i])[:2]:
+                    raise DatasetError(f"{what} {i} is {np.shape(m)[1]}x{np.shape(m)[0]} px, its image "
+                                       f"{np.shape(sample['images'][i])[1]}x{np.shape(sample['images'][i])[0]}",
+                                       sample.get("key"))
+            cropped_masks[out_key] = np.stack(
+                [crop_image(np.asarray(masks[i], np.uint8), boxes[i], s, pre=img_aff[i]) for i in range(v)])
         j2d_crop = crops.crop_from_img(torch.as_tensor(j2d_virt), torch.as_tensor(boxes), s).numpy()
         inside = crops.inside(j2d_crop, s)
         vis_out = vis & inside
@@ -263,8 +268,8 @@ class MultiViewTransform:
         for key in ("vertices_ref", "mano_pose", "mano_betas"):
             if key in geo:
                 out[key] = torch.from_numpy(np.asarray(geo[key], np.float32))
-        if hand_masks is not None:
-            out["hand_masks"] = torch.from_numpy(hand_masks)
+        for key, m in cropped_masks.items():
+            out[key] = torch.from_numpy(m)
         if self.pad_views is not None:
             out = pad_views(out, self.pad_views)
         return out
@@ -299,8 +304,9 @@ def pad_views(sample: dict[str, Any], num: int) -> dict[str, Any]:
     cat("view_mask", torch.zeros(1, dtype=torch.bool))
     if "fusion_mask" in sample:
         cat("fusion_mask", torch.zeros(1, dtype=torch.bool))
-    if "hand_masks" in sample:
-        cat("hand_masks", torch.zeros(1, *sample["hand_masks"].shape[1:], dtype=torch.uint8))
+    for key in ("hand_masks", "object_masks"):
+        if key in sample:
+            cat(key, torch.zeros(1, *sample[key].shape[1:], dtype=torch.uint8))
     return out
 
 

@@ -43,7 +43,7 @@ from . import classic
 from . import poses as P
 from . import scene as S
 from .compose import compose_scene, shadow_sphere
-from .renderer import HAND_ID, Renderer, RenderOutput
+from .renderer import HAND_ID, OCCLUDER_ID, Renderer, RenderOutput
 from .rigs import (
     PRESETS,
     SPREAD,
@@ -137,6 +137,8 @@ class GeneratedSample:
     vertices_world: np.ndarray | None
     masks: list[np.ndarray] | None
     depth: list[np.ndarray] = field(default_factory=list)
+    #: the objects' visible pixels per view (held, standing and floating objects), with the masks
+    object_masks: list[np.ndarray] | None = None
     #: how many views see the whole hand (all joints in front of the camera and inside the image)
     hand_views: int = 0
 
@@ -386,7 +388,7 @@ class SampleGenerator:
         realistic = cfg.style == "realistic"
         uv, zj = project(rig, joints)
         uploaded = self.renderer.upload(objects)
-        images, masks, depths, vis = [], [], [], []
+        images, masks, object_px, depths, vis = [], [], [], [], []
         try:
             shadows = None
             if realistic:
@@ -412,6 +414,7 @@ class SampleGenerator:
                     img = S.apply_sensor(rng, _antialias(color, out.ids), fixed)
                 images.append(self._encode(rng, img))
                 masks.append(out.ids == HAND_ID)
+                object_px.append(out.ids == OCCLUDER_ID)
                 depths.append(out.depth)
                 vis.append(joint_visibility(uv[v], zj[v], out.ids, out.depth))
         finally:
@@ -426,7 +429,7 @@ class SampleGenerator:
             cameras=None if self.fixed_rig is not None else rig.cameras(),
             boxes=boxes, vertices_world=verts.astype(np.float32) if cfg.store_vertices else None,
             masks=masks if cfg.store_masks else None, depth=depths if cfg.store_depth else [],
-            hand_views=hand_views)
+            hand_views=hand_views, object_masks=object_px if cfg.store_masks else None)
 
     def background(self, rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
         """A background (H, W, 3) uint8 for one view of ``size`` (W, H): a user image or, in the classic
@@ -509,7 +512,7 @@ def _worker_make(index: int) -> tuple[int, int]:
 def write_sample(writer: Any, index: int, s: GeneratedSample) -> None:
     writer.write_sample(index, s.images, s.joints_world, s.joints_2d, s.joints_vis, cameras=s.cameras,
                         boxes=s.boxes, vertices_world=s.vertices_world, masks=s.masks,
-                        depths=s.depth if s.depth else None)
+                        depths=s.depth if s.depth else None, object_masks=s.object_masks)
 
 
 def generate_dataset(config: SynthConfig, out: str | Path, samples: int, workers: int = 1,
