@@ -24,7 +24,7 @@ from typing import Any, Literal
 from ..config import apply_overrides, from_dict, load_yaml, to_dict
 from ..data.registry import FORMATS, DatasetOptions, adapter_options
 from ..data.transforms import Augmentation
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 
 
 @dataclass
@@ -77,15 +77,30 @@ class ContextSwap:
 
     With probability ``prob`` per training view, the pixels of the crop outside the view's hand mask
     (the native format's ``mask_<v>.png``: the hand's visible pixels) are replaced by a patch of one of
-    ``bank`` backgrounds of the synthetic generator's realistic style (procedural rooms and the free
-    photographs, :func:`handmvnet.synth.backgrounds.realistic_background`), so the arm, the held object,
-    the shadows and the table go with the scene. Drawn from ``(trainer.seed, epoch, index)`` on top of
-    the (cached) crops, like view dropout; see :mod:`handmvnet.training.context`. Needs a dataset with
+    ``bank`` backgrounds (``backgrounds``, below), so the arm, the shadows and the table go with the
+    scene; the objects (held, standing, floating) stay where the dataset has their masks
+    (``objects_<v>.png``, written by ``handmvnet synth``). Drawn from ``(trainer.seed, epoch, index)`` on
+    top of the (cached) crops, like view dropout; see :mod:`handmvnet.training.context`. Needs a dataset with
     hand masks (``format: native`` rendered with masks, ``handmvnet synth``'s default).
+
+    ``backgrounds``: which of the generator's backgrounds fill the bank: ``realistic`` (rooms and
+    photographs), ``random`` (the classic style's procedural patterns: gradients, noise, stripes,
+    checkerboards and blurry shapes in random colours, the domain-randomisation kind) or ``both`` (every
+    other one). ``folder``: a folder of your own images (JPEG/PNG, searched recursively), for instance
+    frames of your rig's cameras with nobody in them; 70 % of the bank's backgrounds are then random crops
+    of them, as ``handmvnet synth --backgrounds`` does.
+
+    ``occluders``: the probability per training view (swapped or not) of one or two shapes in front of
+    the hand (ellipses, boxes and polygons, 15–45 % of the crop, over a random joint, filled with a patch
+    of the bank): things between a camera and the hand (another hand, a tool, a part of the rig). The
+    labels stay, so the network learns to place the joints it cannot see. Needs no masks.
     """
 
     prob: float = 0.0
     bank: int = 64
+    backgrounds: Literal["realistic", "random", "both"] = "realistic"
+    folder: Path | None = None
+    occluders: float = 0.0
 
 
 @dataclass
@@ -281,8 +296,19 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
     cs = cfg.data.context_swap
     if not 0.0 <= cs.prob <= 1.0:
         raise ConfigError(f"'data.context_swap.prob' must be in [0, 1], got {cs.prob}", source)
+    if not 0.0 <= cs.occluders <= 1.0:
+        raise ConfigError(f"'data.context_swap.occluders' must be in [0, 1], got {cs.occluders}", source)
     if cs.bank < 1:
         raise ConfigError(f"'data.context_swap.bank' must be at least 1, got {cs.bank}", source)
+    if cs.folder is not None:
+        cs.folder = cs.folder.expanduser().resolve()
+        if check_paths:
+            from ..synth.scene import list_background_images
+
+            try:
+                list_background_images(cs.folder)
+            except InputError as e:
+                raise ConfigError(f"'data.context_swap.folder': {e}", source) from None
     if cs.prob > 0 and cfg.data.format != "native":
         raise ConfigError("'data.context_swap' needs the hand masks of the native format (handmvnet synth "
                           f"stores them), not format {cfg.data.format!r}", source)

@@ -205,8 +205,9 @@ class HandDataModule(pl.LightningDataModule):
             raw = _limit(build_split(self.cfg, self.cfg.train_split, masks=swap),
                          self.cfg.limit_train_samples)
             transform = build_transform(self.cfg, True, self.spec)
-            context = (ContextSwapper(self.cfg.context_swap, self.spec.normalization, self.seed)
-                       if swap else None)
+            cs = self.cfg.context_swap
+            context = (ContextSwapper(cs, self.spec.normalization, self.seed)
+                       if swap or cs.occluders > 0 else None)
             self.datasets["train"] = SeededSplit(raw, transform, self.seed, cache=self.cfg.cache,
                                                  context=context)
         elif not isinstance(self.datasets["train"], SeededSplit):
