@@ -42,15 +42,21 @@ data:
   # measured at step 1800, val MPJPE 46.0 mm / 2D L1 6.66 px with it, 44.5 / 5.95 without
   augment: false
   # half of the training views are shown in front of another scene (src/handmvnet/training/context.py:
-  # outside the hand's mask, a patch of a realistic-style background; the arm, held object, shadows and
-  # table go with the old scene), drawn anew each epoch on the cached crops, so the model learns the hand
-  # and not its renders' scene. Measured (15 min each, 2-core AMD EPYC, 300 test samples of each split,
-  # MPJPE_rel / PA mm; steps vary with the machine's hour):
-  #   realistic renders, without / with (4,590-4,831 / about 5,050 steps): own split 29.0-29.6 / 30.7,
-  #     classic split 54.2-57.0 / 45.6; own split with everything outside the hand mask grey 40.6 / 29.8
-  #   classic renders, without / with (6,790 / about 4,790 steps): own split 36.0 / 37.4,
-  #     realistic split 38.9 / 38.2
-  context_swap: {prob: 0.5}
+  # outside the hand's mask, and its objects' where the renders have objects_<v>.png, a patch of a
+  # background of the bank: `both` = realistic rooms and photographs, and the classic style's random
+  # patterns; the arm, shadows and table go with the old scene), drawn anew each epoch on the cached
+  # crops, so the model learns the hand and not its renders' scene. Measured (15 min each, 2-core AMD
+  # EPYC, 300 test samples of each split, MPJPE_rel mm; steps vary with the machine's hour, so compare
+  # runs of similar steps; docs/native_format.md, "Context swap"):
+  #   realistic renders, no swap (4,590 steps): own split 29.6, classic split 54.2; own split with
+  #     everything outside the hand mask grey 40.6
+  #   realistic renders, prob 0.5, realistic bank (about 5,050 / 4,480 steps): own 30.7 / 31.6,
+  #     classic 45.6 / 46.9
+  #   realistic renders, prob 0.5, both (about 4,515 steps; 4,720 with the objects kept): own 32.7 / 32.0,
+  #     classic 42.2 / 43.3
+  #   classic renders: no swap (6,790 steps) own 36.0, realistic split 38.9; prob 0.5 realistic bank
+  #     (about 4,790) 37.4 / 38.2; prob 0.5 both (about 5,420) 37.0 / 37.9
+  context_swap: {prob: 0.5, backgrounds: both}
   limit_val_samples: 96   # keeps each validation to a few seconds
   # one model for every subset of the rig: half the training samples show the fusion only 2 or 3 of their
   # 4 views (masked; the reference view 0 always stays). Without it the 4-view model evaluated on 2 views
