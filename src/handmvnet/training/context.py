@@ -26,6 +26,11 @@ The objects stay where the dataset has their masks (``objects_<v>.png``, which `
 writes beside the hand masks; ``object_masks`` once cropped): the held object, a standing one, a floating
 occluder. Without them (datasets rendered before they existed) the objects go with the scene, and where
 a held object covers the hand, the background shows through the hole in the hand's mask.
+
+``occluders`` (after the swap, from the same stream; no masks needed): per real view with that
+probability, one or two shapes over a random joint (an ellipse, a stretched box or a polygon of 3–7
+corners, 15–45 % of the crop), filled with a bank patch or a plain colour shaded by one, their edge
+softened by a pixel. The labels stay.
 """
 
 from __future__ import annotations
@@ -132,16 +137,18 @@ class ContextSwapper:
                 cx, cy = joints[int(rng.integers(len(joints)))] + rng.normal(0, 0.05 * s, 2)
                 r = rng.uniform(0.15, 0.45) * s / 2  # half the shape's size
                 kind = rng.random()
-                if kind < 0.4:
+                if kind < 0.4:  # an ellipse
                     cv2.ellipse(alpha, (round(cx), round(cy)), (max(1, round(r)),
                                 max(1, round(r * rng.uniform(0.3, 1.0)))), float(rng.uniform(0, 180)),
                                 0, 360, 1.0, -1)
                 else:
-                    n = 4 if kind < 0.7 else int(rng.integers(3, 8))
-                    angles = np.sort(rng.uniform(0, 2 * np.pi, n)) if n != 4 else \
-                        rng.uniform(0, 2 * np.pi) + np.arange(4) * np.pi / 2
-                    radii = r * (rng.uniform(0.5, 1.0, n) if n != 4 else np.ones(4))
-                    stretch = rng.uniform(0.3, 1.0) if n == 4 else 1.0
+                    if kind < 0.7:  # a box: four corners at right angles, stretched
+                        angles = rng.uniform(0, 2 * np.pi) + np.arange(4) * np.pi / 2
+                        radii, stretch = np.full(4, r), rng.uniform(0.3, 1.0)
+                    else:  # a polygon of 3-7 corners
+                        n = int(rng.integers(3, 8))
+                        angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+                        radii, stretch = r * rng.uniform(0.5, 1.0, n), 1.0
                     pts = np.stack([np.cos(angles) * radii, np.sin(angles) * radii * stretch], 1)
                     a = rng.uniform(0, np.pi)
                     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
@@ -149,7 +156,7 @@ class ContextSwapper:
                     cv2.fillPoly(alpha, [np.round(pts).astype(np.int32)], 1.0)
                 alpha = cv2.GaussianBlur(alpha, (3, 3), 0)
                 fill = self._patch(rng, s)
-                if rng.random() < 0.5:  # a plain thing: the patch's mean colour with its shading
+                if rng.random() < 0.5:  # a plain thing: a random colour, shaded by the patch's grey
                     grey = fill.astype(np.float32).mean(-1, keepdims=True)
                     colour = rng.uniform(20, 235, 3)
                     fill = np.clip(colour * (0.6 + 0.4 * grey / max(float(grey.mean()), 1.0)), 0, 255)
