@@ -106,6 +106,9 @@ def test_style_is_checked(tmp_path, capsys):
 @pytest.mark.parametrize("argv,message", [
     (["--sleeves", "1.5", "--style", "realistic"], "--sleeves must be a probability in [0, 1], got 1.5"),
     (["--sleeves", "0.5"], "--sleeves needs --style realistic"),
+    (["--wide-poses", "-0.1", "--style", "realistic"],
+     "--wide-poses must be a probability in [0, 1], got -0.1"),
+    (["--wide-poses", "0.5"], "--wide-poses needs --style realistic"),
 ])
 def test_sleeves_are_checked(tmp_path, capsys, argv, message):
     assert main(["synth", "--out", str(tmp_path / "s"), "--samples", "1", *argv]) == 2
@@ -123,3 +126,28 @@ def test_settings_added_later_are_left_out_of_old_fingerprints():
     assert "sleeve_probability" not in old  # sleeves off: the folders of earlier versions resume
     assert SynthConfig(rig="mvhand", seed=3, style="realistic",
                        sleeve_probability=0.4).fingerprint()["sleeve_probability"] == 0.4
+    assert "wide_poses" not in old
+    assert SynthConfig(rig="mvhand", style="realistic", wide_poses=0.3).fingerprint()["wide_poses"] == 0.3
+
+
+def test_wide_poses_take_their_share_of_the_free_hands(renderer):
+    """With ``wide_poses`` p, a free hand of the realistic style is the classic sampler's pose with
+    probability p (the same draw the classic style makes from that point of the stream), else the prior's."""
+    from handmvnet.synth import poses as P
+
+    towards = np.array([0.2, -0.3, 0.9]) / np.linalg.norm([0.2, -0.3, 0.9])
+    for share, low, high in ((0.0, 0, 0), (0.4, 0.25, 0.55), (1.0, 1, 1)):
+        gen = generator(renderer, "realistic", wide_poses=share)
+        rng, wide = np.random.default_rng(7), 0
+        for _ in range(60):
+            copy = np.random.default_rng()
+            copy.bit_generator.state = rng.bit_generator.state
+            angles, rot = gen.free_pose(rng, towards, np.ones(20))
+            if share > 0:
+                copy.random()
+            classic = P.angles_to_array(P.sample_angles(copy))
+            same = np.allclose(angles, classic) and np.allclose(
+                rot, P.facing_rotation(copy, gen.axes["palm_normal"], towards))
+            wide += same
+            np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-9)
+        assert low <= wide / 60 <= high, (share, wide)

@@ -91,6 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="realistic style: probability that the forearm is in a sleeve, its cuff 3-12 cm "
                         "behind the wrist, in a fabric colour (default 0: bare forearms; see "
                         "docs/native_format.md for what it changes)")
+    p.add_argument("--wide-poses", type=float, default=0.0, metavar="P",
+                   help="realistic style: share of the free (not grasping) hands posed by the classic "
+                        "style's wider sampler instead of the prior's gestures, for more varied training "
+                        "sets (default 0; see docs/native_format.md for what it changes)")
     p.add_argument("--no-vertices", action="store_true", help="do not store mesh vertices")
     p.add_argument("--no-masks", action="store_true", help="do not store hand masks")
     p.add_argument("--depth", action="store_true", help="also store depth maps (16-bit PNG, millimetres)")
@@ -126,6 +130,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--sleeves must be a probability in [0, 1], got {args.sleeves}")
     if args.sleeves > 0 and args.style != "realistic":
         raise InputError("--sleeves needs --style realistic (the classic hand has no forearm)")
+    if not 0 <= args.wide_poses <= 1:
+        raise InputError(f"--wide-poses must be a probability in [0, 1], got {args.wide_poses}")
+    if args.wide_poses > 0 and args.style != "realistic":
+        raise InputError("--wide-poses needs --style realistic (the classic style always uses that sampler)")
     rig = args.rig
     if args.units is not None:
         from pathlib import Path
@@ -139,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
                          store_vertices=not args.no_vertices, store_masks=not args.no_masks,
                          store_depth=args.depth, target=args.target, spread=args.spread,
                          sequence_frames=args.sequence, fps=args.fps, style=args.style,
-                         sleeve_probability=args.sleeves)
+                         sleeve_probability=args.sleeves, wide_poses=args.wide_poses)
     result = generate_dataset(config, args.out, samples, workers=args.workers,
                               split_fractions=args.split_fractions, progress=not args.quiet)
     print(f"{result['root']}: {result['generated']} sample(s) rendered, {result['skipped']} already there")

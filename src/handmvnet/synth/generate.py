@@ -92,6 +92,10 @@ class SynthConfig:
     table_probability: float = 0.6
     #: realistic style: how often the forearm is in a sleeve (:func:`handmvnet.synth.scene.sample_sleeve`)
     sleeve_probability: float = 0.0
+    #: realistic style: the share of free hands (not grasping) posed by the classic style's wider
+    #: sampler (:func:`handmvnet.synth.poses.sample_angles`, :func:`~handmvnet.synth.poses.facing_rotation`)
+    #: instead of the prior's gestures: more varied fingers and orientations for training sets
+    wide_poses: float = 0.0
     store_vertices: bool = True
     store_masks: bool = True
     store_depth: bool = False
@@ -106,8 +110,8 @@ class SynthConfig:
     def fingerprint(self) -> dict[str, Any]:
         """The JSON-able settings that must match when resuming. Settings added later are left out at
         their defaults (placement keys when not given, the style when classic, the sequence keys for
-        independent samples, sleeves when off), so a folder written before they existed resumes: it
-        renders the same samples."""
+        independent samples, sleeves and wide poses when off), so a folder written before they existed
+        resumes: it renders the same samples."""
         d = asdict(self)
         d["image_size"] = list(self.image_size) if self.image_size else None
         for key in ("target", "spread"):
@@ -121,6 +125,8 @@ class SynthConfig:
             del d["sequence_frames"], d["fps"]
         if self.sleeve_probability == 0:
             del d["sleeve_probability"]
+        if self.wide_poses == 0:
+            del d["wide_poses"]
         return d
 
 
@@ -284,8 +290,10 @@ class SampleGenerator:
                   ) -> tuple[np.ndarray, np.ndarray]:
         """Finger angles (15, 3) and a global rotation (3, 3) of the style's pose prior, holding nothing
         (motion sequences join such poses), the palm turned towards ``towards`` (3,) mostly, for a hand
-        with bone-length factors ``bone_scale`` (20,)."""
-        if self.config.style == "classic":
+        with bone-length factors ``bone_scale`` (20,). In the realistic style a share ``wide_poses`` of
+        them come from the classic style's sampler."""
+        wide = self.config.wide_poses
+        if self.config.style == "classic" or (wide > 0 and rng.random() < wide):
             angles = P.angles_to_array(P.sample_angles(rng))
             return angles, P.facing_rotation(rng, self.axes["palm_normal"], towards)
         from .prior import camera_facing_rotation
