@@ -124,16 +124,14 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     if args.views < 1:
         raise InputError(f"--views must be at least 1, got {args.views}")
-    if not 0 <= args.occluders <= 1:
-        raise InputError(f"--occluders must be a probability in [0, 1], got {args.occluders}")
-    if not 0 <= args.sleeves <= 1:
-        raise InputError(f"--sleeves must be a probability in [0, 1], got {args.sleeves}")
-    if args.sleeves > 0 and args.style != "realistic":
-        raise InputError("--sleeves needs --style realistic (the classic hand has no forearm)")
-    if not 0 <= args.wide_poses <= 1:
-        raise InputError(f"--wide-poses must be a probability in [0, 1], got {args.wide_poses}")
-    if args.wide_poses > 0 and args.style != "realistic":
-        raise InputError("--wide-poses needs --style realistic (the classic style always uses that sampler)")
+    for flag in ("occluders", "sleeves", "wide_poses"):
+        value = getattr(args, flag)
+        if not 0 <= value <= 1:
+            raise InputError(f"--{flag.replace('_', '-')} must be a probability in [0, 1], got {value}")
+    for flag, why in (("sleeves", "the classic hand has no forearm"),
+                      ("wide_poses", "the classic style always uses that sampler")):
+        if getattr(args, flag) > 0 and args.style != "realistic":
+            raise InputError(f"--{flag.replace('_', '-')} needs --style realistic ({why})")
     rig = args.rig
     if args.units is not None:
         from pathlib import Path
