@@ -138,6 +138,13 @@ def test_a_dataset_without_masks_is_refused_with_its_sample(synth, tmp_path):
     with pytest.raises(DatasetError, match="no hand masks") as err:
         split[(0, 0)]
     assert "samples" in str(err.value)
+    # and a training config on it is refused when it is read, before any model is built
+    config = Path(__file__).resolve().parents[2] / "src" / "handmvnet" / "configs" / "test_tiny.yaml"
+    with pytest.raises(ConfigError) as err:
+        load_train_config(config, [f"data.root={bare}", "data.context_swap.prob=0.5"])
+    msg = str(err.value)
+    assert "needs the hand masks" in msg and str(bare / "samples") in msg and "\n" not in msg
+    assert load_train_config(config, [f"data.root={bare}", "data.context_swap.occluders=0.5"])  # none needed
 
 
 def _colourfulness(img: np.ndarray) -> float:

@@ -318,7 +318,20 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
             raise ConfigError("missing key 'data.root' (the dataset folder)", source)
         if not cfg.data.root.exists():
             raise ConfigError(f"dataset path 'data.root' does not exist: {cfg.data.root}", source)
+        if cs.prob > 0 and cfg.data.format == "native":
+            _check_hand_masks(cfg.data.root, source)
     return cfg
+
+
+def _check_hand_masks(root: Path, source: str | Path | None) -> None:
+    """The context swap cuts each view along its hand mask: refuse a native dataset rendered without them
+    (``handmvnet synth --no-masks``) when the config is read, not at the first training batch. The first
+    sample folder stands for the set (synth writes masks for every sample or for none)."""
+    samples = root / "samples"
+    first = min((p for p in samples.iterdir() if p.is_dir()), default=None) if samples.is_dir() else None
+    if first is not None and not any(first.glob("mask_*.png")):
+        raise ConfigError(f"'data.context_swap' needs the hand masks (mask_<v>.png, which handmvnet synth "
+                          f"writes unless --no-masks), and {first} has none", source)
 
 
 def _check_view_dropout(vd: ViewDropout, t: TrainerConfig, source: str | Path | None) -> None:
