@@ -111,7 +111,7 @@ def test_style_is_checked(tmp_path, capsys):
     (["--wide-poses", "0.5"], "--wide-poses needs --style realistic"),
     (["--occluders", "1.5"], "--occluders must be a probability in [0, 1], got 1.5"),
 ])
-def test_sleeves_are_checked(tmp_path, capsys, argv, message):
+def test_synth_probability_flags_are_checked(tmp_path, capsys, argv, message):
     assert main(["synth", "--out", str(tmp_path / "s"), "--samples", "1", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]

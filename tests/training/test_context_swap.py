@@ -145,6 +145,12 @@ def test_a_dataset_without_masks_is_refused_with_its_sample(synth, tmp_path):
     msg = str(err.value)
     assert "needs the hand masks" in msg and str(bare / "samples") in msg and "\n" not in msg
     assert load_train_config(config, [f"data.root={bare}", "data.context_swap.occluders=0.5"])  # none needed
+    # an unfinished sample folder (synth's ".tmp-" ones, which sort first) does not stand for the set
+    (synth / "samples" / ".tmp-000099").mkdir()
+    try:
+        assert load_train_config(config, [f"data.root={synth}", "data.context_swap.prob=0.5"])
+    finally:
+        (synth / "samples" / ".tmp-000099").rmdir()
 
 
 def _colourfulness(img: np.ndarray) -> float:

@@ -161,6 +161,17 @@ def list_samples(root: str | Path) -> list[str]:
     return sorted(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
 
 
+def sample_without_masks(root: str | Path) -> Path | None:
+    """The first complete sample folder of ``root`` if it has no hand masks (``mask_<v>.png``), else None
+    (also None without samples: reading the dataset reports that). ``handmvnet synth`` writes masks for
+    every sample or for none, so the first stands for the set: a cheap check before any sample is read."""
+    if not (Path(root) / "samples").is_dir():
+        return None
+    ids = list_samples(root)
+    folder = Path(root) / "samples" / ids[0] if ids else None
+    return folder if folder is not None and not any(folder.glob("mask_*.png")) else None
+
+
 def _check_shape(arr: np.ndarray, name: str, shape: Sequence[int | None], path: Path) -> np.ndarray:
     arr = np.asarray(arr)
     want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"

@@ -325,13 +325,13 @@ def train_config_from_dict(data: dict[str, Any], source: str | Path | None = Non
 
 def _check_hand_masks(root: Path, source: str | Path | None) -> None:
     """The context swap cuts each view along its hand mask: refuse a native dataset rendered without them
-    (``handmvnet synth --no-masks``) when the config is read, not at the first training batch. The first
-    sample folder stands for the set (synth writes masks for every sample or for none)."""
-    samples = root / "samples"
-    first = min((p for p in samples.iterdir() if p.is_dir()), default=None) if samples.is_dir() else None
-    if first is not None and not any(first.glob("mask_*.png")):
+    (``handmvnet synth --no-masks``) when the config is read, not at the first training batch."""
+    from ..data.native import sample_without_masks
+
+    folder = sample_without_masks(root)
+    if folder is not None:
         raise ConfigError(f"'data.context_swap' needs the hand masks (mask_<v>.png, which handmvnet synth "
-                          f"writes unless --no-masks), and {first} has none", source)
+                          f"writes unless --no-masks), and {folder} has none", source)
 
 
 def _check_view_dropout(vd: ViewDropout, t: TrainerConfig, source: str | Path | None) -> None:
