@@ -135,6 +135,25 @@ def test_forearm_is_as_wide_as_the_hand_at_the_wrist():
     assert 0.07 < np.ptp(elbow[:, 2]) < 0.09
 
 
+def test_forearm_starts_under_the_skin():
+    """The tube's open first ring lies inside the hand all round, so the skin hides it: no lip or gap
+    where the arm leaves the hand. Around the tube's axis, each ring vertex is nearer the axis than the
+    outermost template vertex of its angular sector in a 3 mm slab at the ring."""
+    from handmvnet.handmodel.open_template import open_template
+
+    rest, _ = forearm_rest()
+    ring = rest[:20]
+    axis_yz = np.array([-0.001, 0.0])  # the tube's axis in the (y, z) plane of the template frame
+    hand = open_template("right").vertices.astype(np.float64)
+    slab = hand[np.abs(hand[:, 0] - ring[0, 0]) < 0.0015][:, 1:] - axis_yz
+    assert len(slab) > 20
+    hand_angle, hand_radius = np.arctan2(slab[:, 0], slab[:, 1]), np.linalg.norm(slab, axis=1)
+    for p in ring[:, 1:] - axis_yz:
+        sector = np.abs(np.angle(np.exp(1j * (hand_angle - np.arctan2(p[0], p[1]))))) < np.pi / 16
+        assert sector.any()
+        assert np.linalg.norm(p) < hand_radius[sector].max() - 0.0003  # 0.3 mm under the skin at least
+
+
 def test_zero_bend_forearm_is_straight_behind_the_wrist():
     rest, _ = forearm_rest()
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])

@@ -8,7 +8,7 @@ fingers along +x, thumb on the −z side, wrist joint at the origin; a left hand
   proximal digital crease at the finger base, faint dorsal knuckle wrinkles, three palm creases and two
   wrist creases — and five *nails* on the dorsal side of the distal phalanges, with a lighter free edge.
   The shader evaluates them at each fragment's rest-pose coordinate, so they follow the skin exactly.
-* :func:`forearm_rest` / :func:`pose_forearm`: a tapered elliptic tube (≈ 5 × 3.3 cm at the wrist
+* :func:`forearm_rest` / :func:`pose_forearm`: a tapered elliptic tube (≈ 5.3 × 3.3 cm at the wrist
   growing to 7 × 5.4 cm, 26 cm long) that starts inside the template's wrist stub and emerges from it,
   bent at the wrist by a flexion / deviation rotation that blends in over the first 5 cm, then rotated
   and placed with the hand's global rotation and wrist position. Its far end lies beyond the image in
@@ -22,8 +22,12 @@ import numpy as np
 from ..skeleton import FINGERS
 
 #: Forearm sections: axial position (template x, metres) and elliptic half-axes (z: width, y: thickness).
-#: At the wrist the tube has the template's own wrist section (54 × 35 mm, about an adult wrist's breadth
+#: At the wrist the tube has the template's own wrist section (53 × 33 mm, about an adult wrist's breadth
 #: and depth), widening to about 71 × 51 mm at mid-forearm and 81 × 63 mm at the elbow, adult averages.
+#: Its open first ring lies 4 mm behind the wrist joint and at least 0.8 mm inside the template's skin
+#: all round, so the skin covers it and the arm leaves the hand where the hand narrows to its waist.
+#: (It used to start at 12 mm behind the joint, 54 × 35 mm, where the hand is only 49 × 32 mm: the ring
+#: stood up to 1.5 mm proud of the skin, a lip with a dark gap that showed at 200 px hands.)
 #: (A tube 20 % thinner, narrower than the hand it holds, gave the renders a mannequin's neck at the
 #: wrist; over four 64-sample sets of free hands MediaPipe found 80.8 % of the views with it, 83.9 % with
 #: this arm: docs/native_format.md.)
@@ -34,7 +38,7 @@ from ..skeleton import FINGERS
 #: capture shows the shoulder and body); going on to 1.05 m it is inside 16–18 % of them, with the same
 #: detection rate (86.5 % against 86.8 % over four seeds).
 FOREARM_SECTIONS = np.array([
-    [-0.012, 0.0269, 0.0175], [-0.030, 0.0298, 0.0196], [-0.050, 0.0316, 0.0215], [-0.080, 0.0330, 0.0232],
+    [-0.004, 0.0266, 0.0166], [-0.030, 0.0298, 0.0196], [-0.050, 0.0316, 0.0215], [-0.080, 0.0330, 0.0232],
     [-0.120, 0.0353, 0.0256], [-0.170, 0.0380, 0.0285], [-0.220, 0.0398, 0.0306], [-0.270, 0.0403, 0.0313],
     [-0.340, 0.0408, 0.0322], [-0.420, 0.0414, 0.0331], [-0.500, 0.0420, 0.0339],
     [-0.620, 0.0440, 0.0370], [-0.760, 0.0460, 0.0400], [-0.900, 0.0470, 0.0420], [-1.050, 0.0470, 0.0420],
