@@ -140,10 +140,11 @@ def test_forearm_starts_under_the_skin():
     where the arm leaves the hand. Around the tube's axis, each ring vertex is nearer the axis than the
     outermost template vertex of its angular sector in a 3 mm slab at the ring."""
     from handmvnet.handmodel.open_template import open_template
+    from handmvnet.synth.anatomy import FOREARM_RING
 
     rest, _ = forearm_rest()
-    ring = rest[:20]
-    axis_yz = np.array([-0.001, 0.0])  # the tube's axis in the (y, z) plane of the template frame
+    ring = rest[:FOREARM_RING]
+    axis_yz = ring[:, 1:].mean(0)  # the tube's axis in the (y, z) plane of the template frame
     hand = open_template("right").vertices.astype(np.float64)
     slab = hand[np.abs(hand[:, 0] - ring[0, 0]) < 0.0015][:, 1:] - axis_yz
     assert len(slab) > 20

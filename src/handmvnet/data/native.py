@@ -165,11 +165,11 @@ def sample_without_masks(root: str | Path) -> Path | None:
     """The first complete sample folder of ``root`` if it has no hand masks (``mask_<v>.png``), else None
     (also None without samples: reading the dataset reports that). ``handmvnet synth`` writes masks for
     every sample or for none, so the first stands for the set: a cheap check before any sample is read."""
-    if not (Path(root) / "samples").is_dir():
+    ids = list_samples(root) if (Path(root) / "samples").is_dir() else []
+    if not ids:
         return None
-    ids = list_samples(root)
-    folder = Path(root) / "samples" / ids[0] if ids else None
-    return folder if folder is not None and not any(folder.glob("mask_*.png")) else None
+    folder = Path(root) / "samples" / ids[0]
+    return None if any(folder.glob("mask_*.png")) else folder
 
 
 def _check_shape(arr: np.ndarray, name: str, shape: Sequence[int | None], path: Path) -> np.ndarray:

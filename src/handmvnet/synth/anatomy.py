@@ -22,12 +22,11 @@ import numpy as np
 from ..skeleton import FINGERS
 
 #: Forearm sections: axial position (template x, metres) and elliptic half-axes (z: width, y: thickness).
-#: At the wrist the tube has the template's own wrist section (53 × 33 mm, about an adult wrist's breadth
-#: and depth), widening to about 71 × 51 mm at mid-forearm and 81 × 63 mm at the elbow, adult averages.
-#: Its open first ring lies 4 mm behind the wrist joint and at least 0.8 mm inside the template's skin
-#: all round, so the skin covers it and the arm leaves the hand where the hand narrows to its waist.
-#: (It used to start at 12 mm behind the joint, 54 × 35 mm, where the hand is only 49 × 32 mm: the ring
-#: stood up to 1.5 mm proud of the skin, a lip with a dark gap that showed at 200 px hands.)
+#: The open first ring lies 4 mm behind the wrist joint, 53 × 33 mm (about an adult wrist's breadth and
+#: depth) and at least 0.8 mm inside the template's skin all round, so the skin hides it and the arm
+#: leaves the hand where the hand narrows behind the joint (a ring proud of the skin shows as a lip with
+#: a dark line: docs/native_format.md, "The wrist seam"). The tube widens to about 71 × 51 mm at
+#: mid-forearm and 81 × 63 mm at the elbow, adult averages.
 #: (A tube 20 % thinner, narrower than the hand it holds, gave the renders a mannequin's neck at the
 #: wrist; over four 64-sample sets of free hands MediaPipe found 80.8 % of the views with it, 83.9 % with
 #: this arm: docs/native_format.md.)
