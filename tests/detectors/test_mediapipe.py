@@ -213,6 +213,32 @@ def test_detection_inside_a_box_maps_back_to_the_image(renders):
 
 
 @needs_real
+def test_tracked_detection_stands_alone_in_image_pixels(renders):
+    from handmvnet.data.registry import build_dataset
+    from handmvnet.detectors import build_detector, select_hand
+
+    ds = build_dataset("native", renders["right"], "test")
+    images = [img for i in range(len(ds)) for img in ds.get_raw(i)["images"]]
+    truth = [j for i in range(len(ds)) for j in ds.get_raw(i)["joints_2d"]]
+    with build_detector("mediapipe") as det:
+        first = [select_hand(det.detect_tracked(img), "right") for img in images]
+        # again, last view first: each call holds no state from the call before it
+        again = [select_hand(det.detect_tracked(img), "right") for img in images[::-1]][::-1]
+        plain = [select_hand(det.detect(img), "right") for img in images]
+    errs = []
+    for a, b, t in zip(first, again, truth):
+        assert (a is None) == (b is None)
+        if a is not None:
+            # the same answer on the same frame, to the detector's float noise
+            np.testing.assert_allclose(a.joints_2d, b.joints_2d, atol=0.5)
+            errs.append(np.median(np.linalg.norm(a.joints_2d - t, axis=-1)))
+    # the tracker's second pass starts from the palm detector's hand: it finds what the image mode finds
+    # (give or take a view it loses on the way) and keeps it in full-image pixels near the labels
+    assert len(errs) >= sum(d is not None for d in plain) - 2 and len(errs) >= len(images) // 5
+    assert np.median(errs) < 20.0, errs
+
+
+@needs_real
 def test_detector_to_3d_on_renders(renders):
     from handmvnet.data.registry import build_dataset
     from handmvnet.detectors import build_detector, detect_views, triangulate_joints

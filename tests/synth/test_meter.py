@@ -83,6 +83,31 @@ def test_search_inside_the_labelled_box(rendered):
         measure(rendered, ScriptedDetector(rendered), search="everywhere")
 
 
+class TrackingDetector(ScriptedDetector):
+    """The scripted answers, through ``detect_tracked`` only (as MediaPipe's tracker on a still frame)."""
+
+    def __init__(self, root, **kw):
+        super().__init__(root, **kw)
+        self.tracked = 0
+
+    def detect(self, image, box=None):
+        raise AssertionError("search='tracked' must not call detect")
+
+    def detect_tracked(self, image):
+        self.tracked += 1
+        return super().detect(image)
+
+
+def test_search_tracked_uses_the_tracker(rendered):
+    flat = [k for k, w in enumerate(whole_views(rendered)) if w]
+    det = TrackingDetector(rendered, shift=(0.0, 1.5), missing=flat[:1])
+    r = measure(rendered, det, search="tracked")
+    assert det.tracked == r.views and r.found == len(flat) - 1
+    assert r.median_2d_px == pytest.approx(1.5, abs=1e-4)
+    with pytest.raises(ValueError, match="tracker"):  # a detector without one
+        measure(rendered, ScriptedDetector(rendered), search="tracked")
+
+
 def test_box_iou():
     a = np.array([0.0, 0.0, 10.0, 10.0])
     assert box_iou(a, a) == pytest.approx(1.0)

@@ -28,9 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-samples", type=int, default=None, metavar="N", help="the first N samples (all)")
     p.add_argument("--side", choices=("right", "left"), default=None,
                    help="the hand to look for (default: the dataset's hand_side)")
-    p.add_argument("--search", choices=("image", "labels"), default="image",
-                   help="where the detector looks: the whole image (default), or only the labelled hand's "
-                        "box (then the misses are about the hand's look, not its size in the frame)")
+    p.add_argument("--search", choices=("image", "labels", "tracked"), default="image",
+                   help="where the detector looks: the whole image (default); only the labelled hand's "
+                        "box (then the misses are about the hand's look, not its size in the frame); or "
+                        "the whole image as MediaPipe's tracker sees a hand it holds (its crop from its "
+                        "own landmarks of a first pass, not from the palm detector)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the figures as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_detector_arguments(p)

@@ -135,18 +135,24 @@ class MediaPipeHandDetector(HandDetector):
         self._frame_ms = 1000.0 / float(fps)
         self._frames = 0
         mp = import_mediapipe()
-        from mediapipe.tasks.python import BaseOptions, vision
+        from mediapipe.tasks.python import BaseOptions
 
         self._mp = mp
-        options = vision.HandLandmarkerOptions(
+        self._options = dict(
             base_options=BaseOptions(model_asset_path=str(self.model_path)),
-            running_mode=vision.RunningMode.VIDEO if mode == "video" else vision.RunningMode.IMAGE,
             num_hands=int(num_hands), min_hand_detection_confidence=float(min_detection_confidence),
             min_hand_presence_confidence=float(min_presence_confidence),
             min_tracking_confidence=float(min_tracking_confidence))
+        self._landmarker = self._new_landmarker(mode)
+
+    def _new_landmarker(self, mode: str):
+        from mediapipe.tasks.python import vision
+
+        running = vision.RunningMode.VIDEO if mode == "video" else vision.RunningMode.IMAGE
         try:
             with native_info_filtered():
-                self._landmarker = vision.HandLandmarker.create_from_options(options)
+                return vision.HandLandmarker.create_from_options(
+                    vision.HandLandmarkerOptions(running_mode=running, **self._options))
         except (RuntimeError, ValueError) as e:
             first = (str(e).strip().splitlines() or ["unknown error"])[0]
             raise ModelMissingError(f"MediaPipe cannot load this hand model ({first})", self.model_path) \
@@ -180,6 +186,27 @@ class MediaPipeHandDetector(HandDetector):
             raise InputError(f"detection box must be finite xyxy with x1 > x0, y1 > y0, got {box.tolist()}")
         return self._run_in_box(image, box)
 
+    def detect_tracked(self, image: np.ndarray) -> list[HandDetection]:
+        """Every hand MediaPipe's tracker returns on ``image`` held still, best first.
+
+        In video mode MediaPipe crops each frame's hand from the landmarks of the frame before, not from
+        the palm detector's box. A fresh video-mode landmarker sees ``image`` twice: the palm detector
+        finds the hand in the first pass, the second pass's crop comes from the first's landmarks. That is
+        what a live camera gets once it holds the hand (:mod:`handmvnet.synth.meter`'s
+        ``search="tracked"``); each call stands alone, whatever this detector's ``mode``."""
+        if self._landmarker is None:
+            raise RuntimeError("detector is closed")
+        image = _check_image(image)
+        mp_image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image))
+        landmarker = self._new_landmarker("video")
+        try:
+            landmarker.detect_for_video(mp_image, 0)
+            result = landmarker.detect_for_video(mp_image, int(round(self._frame_ms)))
+        finally:
+            with native_info_filtered():
+                landmarker.close()
+        return self._detections(result, image.shape[:2])
+
     def _run_in_box(self, image: np.ndarray, box: np.ndarray) -> list[HandDetection]:
         import cv2
         import torch
@@ -211,7 +238,11 @@ class MediaPipeHandDetector(HandDetector):
             self._frames += 1
         else:
             result = self._landmarker.detect(mp_image)
-        h, w = image.shape[:2]
+        return self._detections(result, image.shape[:2])
+
+    def _detections(self, result, shape: tuple[int, int]) -> list[HandDetection]:
+        """A Tasks ``HandLandmarkerResult`` of an image of ``shape`` (H, W) as detections, best first."""
+        h, w = shape
         dets = []
         world_all = list(getattr(result, "hand_world_landmarks", None) or [])
         for i, (landmarks, categories) in enumerate(zip(result.hand_landmarks, result.handedness)):

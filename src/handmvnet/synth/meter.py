@@ -27,7 +27,11 @@ miss). Reported (:class:`MeterResult`):
 
 With ``search="labels"`` (``--search labels``) the detector looks only inside a crop around the labelled
 hand (twice its extent, as a tracker's crop):
-what is left of the misses is then the look of the hand, not the size of the hand in the frame.
+what is left of the misses is then the look of the hand, not the size of the hand in the frame. With
+``search="tracked"`` (``--search tracked``) every view is seen as a live camera sees a hand it already
+holds: MediaPipe's tracker crops the hand from its own landmarks of a first pass instead of from the palm
+detector's box (``MediaPipeHandDetector.detect_tracked``); that separates the landmark model's error from
+the palm detector's crop.
 
 Python: ``measure(root, detector)``; command line: ``handmvnet synth-meter --data DIR``.
 """
@@ -48,6 +52,8 @@ MIN_UNHIDDEN = 0.9
 #: MANO21 joints whose MediaPipe landmark means the same anatomical point: the wrist, the thumb's MCP and
 #: IP, each finger's MCP, PIP and DIP (not the thumb CMC, 1, nor the tips 4, 8, 12, 16, 20).
 AGREED_JOINTS = (0, 2, 3, 5, 6, 7, 9, 10, 11, 13, 14, 15, 17, 18, 19)
+#: Where the detector looks (see :func:`measure`).
+SEARCHES = ("image", "labels", "tracked")
 #: MANO21 index of the middle finger's MCP (the wrist → middle-MCP direction points into the hand).
 MIDDLE_MCP = 9
 
@@ -112,7 +118,8 @@ def measure(root: str | Path, detector: Any, max_samples: int | None = None, sid
 
     ``search`` "image": the detector searches the whole image (the headline figure); "labels": only
     a square crop of twice the labelled joints' extent, which separates "is this a hand"
-    from "can the full-image palm detector find a hand this small"."""
+    from "can the full-image palm detector find a hand this small"; "tracked": the whole image through
+    the detector's ``detect_tracked`` (MediaPipe's tracking crop on a still frame)."""
     from tqdm import tqdm
 
     from ..data.native import list_samples, read_meta, read_sample
@@ -120,6 +127,11 @@ def measure(root: str | Path, detector: Any, max_samples: int | None = None, sid
     from ..detectors import select_hand, stack_detections, triangulate_joints
     from ..detectors.base import tight_box
 
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    if search == "tracked" and not hasattr(detector, "detect_tracked"):
+        raise ValueError(f"search='tracked' needs a detector with a tracker (MediaPipe), got "
+                         f"{type(detector).__name__}")
     side = side or read_meta(root).get("hand_side", "right")
     ids = list_samples(root)[: max_samples or None]
     views = whole = 0
@@ -129,10 +141,11 @@ def measure(root: str | Path, detector: Any, max_samples: int | None = None, sid
         s = read_sample(root, sid, masks=True, depths=False)
         inside = labelled_inside(s).astype(bool).all(-1)  # (V,) the whole hand in view
         unhidden = unhidden_fraction(s)  # (V,) or None
-        if search not in ("image", "labels"):
-            raise ValueError(f"search must be 'image' or 'labels', got {search!r}")
-        boxes = [_search_box(j) if search == "labels" else None for j in s["joints_2d"]]
-        chosen = [select_hand(detector.detect(img, box), side) for img, box in zip(s["images"], boxes)]
+        if search == "tracked":
+            chosen = [select_hand(detector.detect_tracked(img), side) for img in s["images"]]
+        else:
+            boxes = [_search_box(j) if search == "labels" else None for j in s["joints_2d"]]
+            chosen = [select_hand(detector.detect(img, box), side) for img, box in zip(s["images"], boxes)]
         views += len(chosen)
         for v, det in enumerate(chosen):
             if not inside[v]:
