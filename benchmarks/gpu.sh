@@ -81,7 +81,7 @@ step() {
 step tests "$L_TEST" "$PY" -m pytest -q -p no:cacheprovider "${TESTS[@]}"
 
 # 2. data: 4 cameras (quick start) and 8 cameras (paper preset)
-step render_quickstart "$L_RENDER" "$PY" -m handmvnet synth --out "$OUT/data4" --rig mvhand --views 4 \
+step render_quickstart "$L_RENDER" "$PY" -m handmvnet synth --out "$OUT/data4" --rig mvhand --style classic --views 4 \
   --image-size "$SIZE" --samples "$SAMPLES" --workers "$((WORKERS > 0 ? WORKERS : 1))" --quiet
 step render_paper "$L_RENDER" "$PY" -m handmvnet synth --out "$OUT/data8" --rig random --views 8 \
   --image-size "$SIZE" --samples "$SAMPLES" --workers "$((WORKERS > 0 ? WORKERS : 1))" --seed 1 --quiet

@@ -15,7 +15,7 @@ CONFIG=$("$PY" -c "import importlib.resources as r; print(r.files('handmvnet') /
 
 echo "== 1/3 synthetic data: $SAMPLES samples, mvhand rig (4 cameras), 320x240 -> $DATA"
 start=$(date +%s)
-"$PY" -m handmvnet synth --out "$DATA" --rig mvhand --image-size 320x240 --samples "$SAMPLES" \
+"$PY" -m handmvnet synth --out "$DATA" --rig mvhand --style classic --image-size 320x240 --samples "$SAMPLES" \
     --workers "$WORKERS" --seed 0
 echo "   data: $(( $(date +%s) - start )) s"
 

@@ -19,8 +19,9 @@ from handmvnet.synth.meter import box_iou, measure, unhidden_fraction
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     root = tmp_path_factory.mktemp("meter") / "set"
-    generate_dataset(SynthConfig(rig="mvhand", image_size=(192, 144), seed=21, occluder_probability=0.0),
-                     root, 3, progress=False)
+    # classic: a hand with nothing else in the picture (the realistic style's forearm: a test of its own)
+    generate_dataset(SynthConfig(rig="mvhand", image_size=(192, 144), seed=21, occluder_probability=0.0,
+                                 style="classic"), root, 3, progress=False)
     return root
 
 

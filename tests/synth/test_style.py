@@ -1,5 +1,6 @@
-"""The two styles: classic keeps the old look (no forearm, no shadows, no held objects, no AO), realistic
-adds them; both render motion sequences; the style is checked and old folders still resume."""
+"""The two styles: realistic (the default) has a forearm, shadows, held objects and AO, classic keeps the
+old look without them; both render motion sequences; the style is checked and old folders still resume
+with --style classic."""
 
 import json
 
@@ -105,10 +106,10 @@ def test_style_is_checked(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,message", [
     (["--sleeves", "1.5", "--style", "realistic"], "--sleeves must be a probability in [0, 1], got 1.5"),
-    (["--sleeves", "0.5"], "--sleeves needs --style realistic"),
+    (["--sleeves", "0.5", "--style", "classic"], "--sleeves needs --style realistic"),
     (["--wide-poses", "-0.1", "--style", "realistic"],
      "--wide-poses must be a probability in [0, 1], got -0.1"),
-    (["--wide-poses", "0.5"], "--wide-poses needs --style realistic"),
+    (["--wide-poses", "0.5", "--style", "classic"], "--wide-poses needs --style realistic"),
     (["--occluders", "1.5"], "--occluders must be a probability in [0, 1], got 1.5"),
 ])
 def test_synth_probability_flags_are_checked(tmp_path, capsys, argv, message):
@@ -119,16 +120,35 @@ def test_synth_probability_flags_are_checked(tmp_path, capsys, argv, message):
 
 
 def test_settings_added_later_are_left_out_of_old_fingerprints():
-    # a folder written before --style and --sequence existed carries neither key: it must still resume
-    old = SynthConfig(rig="mvhand", seed=3).fingerprint()
+    # a folder written before --style and --sequence existed (classic, the default then) carries neither
+    # key: it must still resume with --style classic
+    old = SynthConfig(rig="mvhand", seed=3, style="classic").fingerprint()
     assert "style" not in old and "sequence_frames" not in old and "fps" not in old
-    assert SynthConfig(rig="mvhand", seed=3, style="realistic").fingerprint()["style"] == "realistic"
-    assert SynthConfig(rig="mvhand", seed=3, sequence_frames=4).fingerprint()["sequence_frames"] == 4
+    assert SynthConfig(rig="mvhand", seed=3).fingerprint()["style"] == "realistic"  # the default now
+    assert SynthConfig(rig="mvhand", seed=3, style="classic",
+                       sequence_frames=4).fingerprint()["sequence_frames"] == 4
     assert "sleeve_probability" not in old  # sleeves off: the folders of earlier versions resume
     assert SynthConfig(rig="mvhand", seed=3, style="realistic",
                        sleeve_probability=0.4).fingerprint()["sleeve_probability"] == 0.4
     assert "wide_poses" not in old
     assert SynthConfig(rig="mvhand", style="realistic", wide_poses=0.3).fingerprint()["wide_poses"] == 0.3
+
+
+def test_a_classic_folder_of_an_earlier_version_says_how_to_resume(tmp_path, capsys):
+    out = tmp_path / "old"
+    args = ["synth", "--out", str(out), "--rig", "mvhand", "--image-size", "64x48", "--samples", "1",
+            "--quiet"]
+    assert main(args + ["--style", "classic"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert "style" not in meta["synth"]  # what an earlier version, whose default was classic, wrote
+    capsys.readouterr()
+    assert main(args + ["--samples", "2"]) == 2  # today's default is realistic
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rendered in the classic style" in err[0] and "add --style classic" in err[0]
+    assert main(args + ["--samples", "2", "--seed", "9"]) == 2  # another difference: the general line
+    assert "other synth settings" in capsys.readouterr().err
+    assert main(args + ["--samples", "2", "--style", "classic"]) == 0
+    assert "1 sample(s) rendered, 1 already there" in capsys.readouterr().out
 
 
 def test_wide_poses_take_their_share_of_the_free_hands(renderer):

@@ -22,7 +22,8 @@ EPILOG = """examples:
   handmvnet synth --out data/synth --samples 1000 --rig dexycb --workers 2
   handmvnet synth --out data/random4 --samples 500 --rig random --views 4 --image-size 320x240
   handmvnet synth --out data/myrig --samples 500 --rig calib/rig.json
-  handmvnet synth --out data/myrig --samples 500 --rig calib/rig.json --target 0,0.05,0.6 --spread 0.03"""
+  handmvnet synth --out data/myrig --samples 500 --rig calib/rig.json --target 0,0.05,0.6 --spread 0.03
+  handmvnet synth --out data/quick --samples 3000 --rig mvhand --image-size 320x240 --style classic"""
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -103,10 +104,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "frame k of sequence s; sequences.json lists the frame order) (default 0: "
                         "independent samples)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of --sequence (default 30)")
-    p.add_argument("--style", choices=("classic", "realistic"), default="classic",
-                   help="classic: the renders of earlier versions, unchanged for a seed; realistic: forearm, "
-                        "creases and nails, shadows, ambient occlusion, grasped objects, photographs and "
-                        "rooms behind the hand, the anatomical pose prior (slower) (default classic)")
+    p.add_argument("--style", choices=("classic", "realistic"), default="realistic",
+                   help="realistic: forearm, creases and nails, shadows, ambient occlusion, grasped "
+                        "objects, photographs and rooms behind the hand, the anatomical pose prior; "
+                        "classic: the renders of earlier versions (their default), unchanged for a seed, "
+                        "about a third faster (default realistic)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -15,7 +15,7 @@
 #   handmvnet keypoints detect --data data/keypoints/real4 --out data/keypoints/real4/detections.npz --workers 2
 #   handmvnet train --config configs/keypoint_fusion_mediapipe.yaml
 # (on the shared 2-core CPU: about 23 min for all of it before the training). For hands without a forearm
-# (the classic renders) add caches rendered without --style realistic to generator.detections: one model
+# (the classic renders) add caches rendered with --style classic to generator.detections: one model
 # then serves both (docs/keypoint_fusion.md, "Measured"). 90 % of every batch are cache samples
 # (a random subset of a rendered sample's views in random order), 10 % generated ones
 # (configs/keypoint_fusion.yaml's generator). The model adds to the preset the whole hint in every token

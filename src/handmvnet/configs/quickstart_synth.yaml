@@ -1,5 +1,6 @@
 # Synthetic quick start: a small CPU model trained on rendered hands on a 2-core CPU in about 15 minutes.
-#   handmvnet synth --out data/synth_quickstart --rig mvhand --image-size 320x240 --samples 3000 --workers 2
+#   handmvnet synth --out data/synth_quickstart --rig mvhand --style classic --image-size 320x240 --samples 3000 \
+#     --workers 2
 #   handmvnet train --config configs/quickstart_synth.yaml
 #   handmvnet eval --checkpoint runs/quickstart_synth-*/checkpoints/best.ckpt --data data/synth_quickstart
 # (scripts/quickstart.sh runs all three.) The run stops after `trainer.max_time` whatever the CPU's speed,

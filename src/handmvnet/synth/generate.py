@@ -30,7 +30,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -72,11 +72,11 @@ class SynthConfig:
     rig-world metres and ``spread`` (m) the hand placement (None: derived from the rig, see the module
     docstring; a random rig takes ``spread`` only); ``sequence_frames`` N > 0 makes sample ``s·N + k``
     frame k of motion sequence s, at ``fps`` frames per second. ``style`` (:data:`STYLES`):
-    ``classic`` renders what handmvnet always rendered for a seed (a hand without forearm, unshadowed
-    lights, floating primitives, :mod:`handmvnet.synth.classic`); ``realistic`` adds the forearm,
-    creases and nails, measured skin albedos, shadow-casting lights, ambient occlusion, auto exposure /
-    white balance, grasped objects, photographs and rooms behind the hand and the anatomical pose prior
-    (:mod:`handmvnet.synth.compose`).
+    ``realistic`` (the default) renders the forearm, creases and nails, measured skin albedos,
+    shadow-casting lights, ambient occlusion, auto exposure / white balance, grasped objects,
+    photographs and rooms behind the hand and the anatomical pose prior (:mod:`handmvnet.synth.compose`);
+    ``classic``, the default of earlier versions, renders what they rendered for a seed (a hand without
+    forearm, unshadowed lights, floating primitives, :mod:`handmvnet.synth.classic`), a third faster.
     """
 
     rig: str = "dexycb"
@@ -102,16 +102,16 @@ class SynthConfig:
     #: frames per motion sequence (0 = independent samples); see :mod:`handmvnet.synth.sequence`
     sequence_frames: int = 0
     fps: float = 30.0
-    style: str = "classic"
+    style: str = "realistic"
     extra: dict[str, Any] = field(default_factory=dict)
     target: tuple[float, float, float] | None = None
     spread: float | None = None
 
     def fingerprint(self) -> dict[str, Any]:
         """The JSON-able settings that must match when resuming. Settings added later are left out at
-        their defaults (placement keys when not given, the style when classic, the sequence keys for
-        independent samples, sleeves and wide poses when off), so a folder written before they existed
-        resumes: it renders the same samples."""
+        the values they had before they existed (placement keys when not given, the style when classic,
+        the sequence keys for independent samples, sleeves and wide poses when off), so a folder written
+        before they existed resumes with the same settings: it renders the same samples."""
         d = asdict(self)
         d["image_size"] = list(self.image_size) if self.image_size else None
         for key in ("target", "spread"):
@@ -553,6 +553,9 @@ def generate_dataset(config: SynthConfig, out: str | Path, samples: int, workers
         except (OSError, json.JSONDecodeError):
             old = None
         if old != config.fingerprint():
+            if isinstance(old, dict) and old == replace(config, style="classic").fingerprint():
+                raise InputError("this folder holds a dataset rendered in the classic style (the default "
+                                 "of earlier versions); add --style classic to resume it", meta_path)
             raise InputError("this folder holds a dataset made with other synth settings; use a new --out "
                              "(or the same arguments to resume)", meta_path)
     gen = SampleGenerator(config) if workers <= 1 else None

@@ -1,7 +1,7 @@
 # MediaPipe Hands (Tasks API, full-image detection, handmvnet.detectors) as a detector error model; each number is
 # defined in handmvnet/keypoints/error_model.py. Fitted on 300 renders (1200 views) no evaluation uses:
 #   handmvnet synth --out fit4 --rig random --views 4 --image-size 640x480 --samples 300 --seed 1500 \
-#       --split-fractions 0,0,1 --no-masks
+#       --split-fractions 0,0,1 --no-masks --style classic
 #   handmvnet keypoints detect --data fit4 --out fit4/detections.npz
 #   handmvnet keypoints fit-errors --data fit4 --detections fit4/detections.npz --out mediapipe_errors.yaml
 # (outside_noise stayed at its default: too few detected joints outside the image to measure it.)
