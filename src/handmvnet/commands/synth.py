@@ -87,7 +87,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("jpg", "png"), default="jpg", help="image format (default jpg)")
     p.add_argument("--backgrounds", default=None, help="folder of background images (else procedural)")
     p.add_argument("--side", choices=("right", "left"), default="right", help="hand side (default right)")
-    p.add_argument("--occluders", type=float, default=0.5, help="probability of occluding objects")
+    p.add_argument("--occluders", type=float, default=0.5, metavar="P",
+                   help="realistic style: probability that the hand grasps an object (and, on a table, "
+                        "half as often an object stands near it); classic: of floating shapes near the "
+                        "hand (default 0.5; 0: free hands)")
     p.add_argument("--sleeves", type=float, default=0.0, metavar="P",
                    help="realistic style: probability that the forearm is in a sleeve, its cuff 3-12 cm "
                         "behind the wrist, in a fabric colour (default 0: bare forearms; see "
