@@ -423,6 +423,20 @@ def test_cli_without_command_prints_help(capsys):
     assert "usage: handmvnet" in capsys.readouterr().out
 
 
+def test_a_closed_output_pipe_ends_the_command_quietly(tmp_path):
+    """``handmvnet ... | head``: once the reader is gone the command stops with 141 (128 + SIGPIPE) and
+    writes nothing to stderr, not a BrokenPipeError traceback."""
+    import subprocess
+
+    argv = [sys.executable, "-m", "handmvnet", "synth", "--out", str(tmp_path / "s"), "--rig", "mvhand",
+            "--image-size", "32x24", "--samples", "1", "--quiet"]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # the reader leaves before the command writes its summary
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141 and err == "", err
+    assert (tmp_path / "s" / "meta.json").is_file()  # the work itself was done
+
+
 COMMANDS = ["bench", "convert-reference", "datasets", "datasets check", "eval", "infer", "mesh", "metrics",
             "rig", "rig show", "rig convert", "rig check", "synth", "train", "triangulate"]
 #: Commands that can run for minutes: each takes --quiet.
