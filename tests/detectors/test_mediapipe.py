@@ -43,10 +43,11 @@ needs_real = pytest.mark.skipif(
 
 
 def _render(root: Path, side: str, samples: int = 6, seed: int = 5) -> Path:
-    """Renders of the mvhand preset (4 cameras on a frontal arc, 640 × 480), all in the test split."""
-    cmd = [sys.executable, "-m", "handmvnet", "synth", "--out", str(root), "--rig", "mvhand",
-           "--samples", str(samples), "--seed", str(seed), "--side", side, "--split-fractions", "0,0,1",
-           "--quiet"]
+    """Classic renders of the mvhand preset (4 cameras on a frontal arc, 640 × 480), all in the test split
+    (the style the bounds below were measured on)."""
+    cmd = [sys.executable, "-m", "handmvnet", "synth", "--out", str(root), "--style", "classic",
+           "--rig", "mvhand", "--samples", str(samples), "--seed", str(seed), "--side", side,
+           "--split-fractions", "0,0,1", "--quiet"]
     subprocess.run(cmd, check=True, capture_output=True, timeout=180)
     return root
 
