@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from ..synth.meter import SEARCHES
 from .detector import add_detector_arguments
 
 NAME = "synth-meter"
@@ -28,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-samples", type=int, default=None, metavar="N", help="the first N samples (all)")
     p.add_argument("--side", choices=("right", "left"), default=None,
                    help="the hand to look for (default: the dataset's hand_side)")
-    p.add_argument("--search", choices=("image", "labels", "tracked"), default="image",
+    p.add_argument("--search", choices=SEARCHES, default="image",
                    help="where the detector looks: the whole image (default); only the labelled hand's "
                         "box (then the misses are about the hand's look, not its size in the frame); or "
                         "the whole image as MediaPipe's tracker sees a hand it holds (its crop from its "

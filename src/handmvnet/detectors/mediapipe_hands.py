@@ -197,7 +197,7 @@ class MediaPipeHandDetector(HandDetector):
         if self._landmarker is None:
             raise RuntimeError("detector is closed")
         image = _check_image(image)
-        mp_image = self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image))
+        mp_image = self._mp_image(image)
         landmarker = self._new_landmarker("video")
         try:
             landmarker.detect_for_video(mp_image, 0)
@@ -231,14 +231,17 @@ class MediaPipeHandDetector(HandDetector):
 
     def _run(self, image: np.ndarray) -> list[HandDetection]:
         """MediaPipe on a whole (H, W, 3) image; detections in that image's pixels, best first."""
-        mp = self._mp
-        mp_image = mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(image))
+        mp_image = self._mp_image(image)
         if self.mode == "video":
             result = self._landmarker.detect_for_video(mp_image, int(round(self._frames * self._frame_ms)))
             self._frames += 1
         else:
             result = self._landmarker.detect(mp_image)
         return self._detections(result, image.shape[:2])
+
+    def _mp_image(self, image: np.ndarray):
+        """An (H, W, 3) uint8 RGB array as MediaPipe's ``mp.Image``."""
+        return self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(image))
 
     def _detections(self, result, shape: tuple[int, int]) -> list[HandDetection]:
         """A Tasks ``HandLandmarkerResult`` of an image of ``shape`` (H, W) as detections, best first."""
